@@ -3,9 +3,19 @@ The k-step interventional model error (DESIGN.md §5; seed Tables 1, 3-6).
 
 Start states are held-out real transitions (their ``sim_state``); the actions are a fixed open-loop sequence
 (default: the behaviour policy's own actions a_t, without the reflex); the truth is the env oracle's
-interventional mean; the model is rolled out open-loop from the same start observation with its interventional
-prediction. The error at step k is the mean over start states and observation dimensions of the squared
-difference.
+interventional mean over M simulator copies. The model is rolled out open-loop from the same start observation
+under one of two protocols:
+
+- ``"monte_carlo"`` (default): N rollouts of the model's own sampling (:meth:`WorldModel.sample`: the naive
+  ensemble a Gaussian draw from a random elite, the bridge one w ~ p(w | s) into a random elite, per step), their
+  mean against the oracle's mean. A perfect model's error is then only Monte-Carlo noise,
+  ``Var[s_k] (1/N + 1/M)`` per coordinate, which is reported as the floor.
+- ``"mean"``: the model's interventional mean prediction fed back as the next input. Even a perfect one-step
+  model then pays the gap between the mean of the dynamics and the dynamics of the mean at k > 1 (not in the
+  reported floor, which is the truth's Monte-Carlo part only).
+
+The error at step k is the mean over start states and observation dimensions of the squared difference, in raw
+units (the seed's tables) and standardised (each coordinate divided by its std in the data).
 """
 
 from typing import Any, NamedTuple
@@ -25,6 +35,10 @@ class InterventionalTruth(NamedTuple):
     reward: np.ndarray  # (n, k)
     obs_se: np.ndarray  # (n, k, obs_dim) Monte-Carlo standard errors
     reward_se: np.ndarray  # (n, k)
+    n_samples: int  # M, simulator copies behind each mean
+
+
+PROTOCOLS: tuple[str, ...] = ("monte_carlo", "mean")
 
 
 class KStepError(NamedTuple):
@@ -32,7 +46,10 @@ class KStepError(NamedTuple):
 
     mse: np.ndarray  # (k,) observation MSE at each step
     reward_mse: np.ndarray  # (k,)
-    truth_floor: np.ndarray  # (k,) mean squared Monte-Carlo standard error of the truth (what a perfect model sees)
+    truth_floor: np.ndarray  # (k,) expected MSE of a perfect model under the protocol (Monte-Carlo noise)
+    mse_standardised: np.ndarray  # (k,) MSE with each coordinate divided by its std in the data
+    floor_standardised: np.ndarray  # (k,) truth_floor in the same units
+    reward_floor: np.ndarray  # (k,)
 
 
 def oracle_truth(
@@ -65,6 +82,7 @@ def oracle_truth(
         reward=np.stack([m.reward for m in means]),
         obs_se=np.stack([m.obs_se for m in means]),
         reward_se=np.stack([m.reward_se for m in means]),
+        n_samples=int(n_samples),
     )
 
 
@@ -102,7 +120,7 @@ def interventional_truth(
 
 def open_loop_rollout(model: WorldModel, start_obs: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
-    Roll ``model``'s interventional mean prediction forward open-loop.
+    Roll ``model``'s interventional mean prediction forward open-loop (the ``"mean"`` protocol).
 
     :param start_obs: (n, obs_dim)
     :param actions: (n, k, action_dim)
@@ -116,11 +134,70 @@ def open_loop_rollout(model: WorldModel, start_obs: np.ndarray, actions: np.ndar
     return np.stack(predicted_obs, axis=1), np.stack(predicted_reward, axis=1)
 
 
-def kstep_error(model: WorldModel, truth: InterventionalTruth) -> KStepError:
-    """The per-step interventional error of ``model`` against the oracle ``truth``."""
-    obs, reward = open_loop_rollout(model, truth.start_obs, truth.actions)
+def sampled_rollouts(
+    model: WorldModel, start_obs: np.ndarray, actions: np.ndarray, n_rollouts: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """
+    ``n_rollouts`` open-loop rollouts of the model's own sampling (:meth:`WorldModel.sample`) from every start.
+
+    :param start_obs: (n, obs_dim)
+    :param actions: (n, k, action_dim)
+    :param n_rollouts: N >= 1
+    :param rng: the rollouts' randomness
+    :return: observations (N, n, k, obs_dim) and rewards (N, n, k)
+    """
+    if n_rollouts < 1:
+        raise ValueError(f"n_rollouts must be >= 1, got {n_rollouts}")
+    n, k = actions.shape[:2]
+    obs = np.tile(np.asarray(start_obs, dtype=np.float32), (n_rollouts, 1))
+    tiled_actions = np.tile(np.asarray(actions, dtype=np.float32), (n_rollouts, 1, 1))
+    observations, rewards = [], []
+    for t in range(k):
+        obs, reward = model.sample(obs, tiled_actions[:, t], rng)
+        observations.append(obs)
+        rewards.append(reward)
+    return (
+        np.stack(observations, axis=1).reshape(n_rollouts, n, k, -1),
+        np.stack(rewards, axis=1).reshape(n_rollouts, n, k),
+    )
+
+
+def kstep_error(
+    model: WorldModel,
+    truth: InterventionalTruth,
+    protocol: str = "monte_carlo",
+    n_rollouts: int = 32,
+    seed: int = 0,
+    obs_std: np.ndarray | None = None,
+) -> KStepError:
+    """
+    The per-step interventional error of ``model`` against the oracle ``truth``.
+
+    :param protocol: "monte_carlo" (the mean of ``n_rollouts`` sampled rollouts) or "mean" (see the module)
+    :param n_rollouts: N, sampled rollouts per start (``"monte_carlo"``)
+    :param seed: seeds the sampled rollouts
+    :param obs_std: (obs_dim,) per-coordinate std for the standardised error (default: of the truth's start states)
+    """
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
+    obs_var, reward_var = truth.obs_se**2, truth.reward_se**2  # Var / M of the truth's means
+    if protocol == "monte_carlo":
+        rng = np.random.default_rng(seed)
+        samples_obs, samples_reward = sampled_rollouts(model, truth.start_obs, truth.actions, n_rollouts, rng)
+        obs, reward = samples_obs.mean(axis=0), samples_reward.mean(axis=0)
+        # a perfect model's N-sample mean misses the truth's M-sample mean by Var (1/N + 1/M)
+        inflation = 1.0 + truth.n_samples / n_rollouts
+        obs_var, reward_var = obs_var * inflation, reward_var * inflation
+    else:
+        obs, reward = open_loop_rollout(model, truth.start_obs, truth.actions)
+    scale = truth.start_obs.std(axis=0) if obs_std is None else np.asarray(obs_std, dtype=np.float64)
+    scale = np.where(scale > 1e-8, scale, 1.0) ** 2
+    squared = (obs - truth.obs) ** 2
     return KStepError(
-        mse=((obs - truth.obs) ** 2).mean(axis=(0, 2)),
+        mse=squared.mean(axis=(0, 2)),
         reward_mse=((reward - truth.reward) ** 2).mean(axis=0),
-        truth_floor=(truth.obs_se**2).mean(axis=(0, 2)),
+        truth_floor=obs_var.mean(axis=(0, 2)),
+        mse_standardised=(squared / scale).mean(axis=(0, 2)),
+        floor_standardised=(obs_var / scale).mean(axis=(0, 2)),
+        reward_floor=reward_var.mean(axis=0),
     )

@@ -30,7 +30,7 @@ import sb3_dpc  # noqa: F401  (registers the envs)
 from sb3_dpc.data import collect
 from sb3_dpc.envs.confounding import CONFOUNDING_STRUCTURES
 from sb3_dpc.envs.registration import resolve_env_id
-from sb3_dpc.evaluation import interventional_truth, kstep_error
+from sb3_dpc.evaluation import PROTOCOLS, interventional_truth, kstep_error
 from sb3_dpc.utils import atomic_write_json, atomic_write_text, parse_key_values
 from sb3_dpc.world_models import make_world_model
 
@@ -60,11 +60,15 @@ def run_benchmark(
     episode_length: int = 200,
     eval_steps: int = 2000,
     progress: bool = True,
+    protocol: str = "monte_carlo",
+    n_rollouts: int = 32,
 ) -> list[dict[str, Any]]:
     """
     Run the benchmark grid; returns one row per (task, confounding, model, n_steps, horizon, seed).
 
     :param model_kwargs: constructor kwargs per model name ("naive", "dpc"; "oracle" uses "naive"'s)
+    :param protocol: "monte_carlo" or "mean" (:func:`sb3_dpc.evaluation.kstep_error`)
+    :param n_rollouts: sampled model rollouts per start under "monte_carlo"
     """
     env_kwargs, model_kwargs = env_kwargs or {}, model_kwargs or {}
     unknown = sorted(set(models) - set(MODELS))
@@ -75,6 +79,8 @@ def run_benchmark(
             raise ValueError(f"confounding must be one of {CONFOUNDING_STRUCTURES}, got {structure!r}")
     if min(n_steps) < 1 or min(horizons) < 1:
         raise ValueError("n_steps and horizons must be >= 1")
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
     max_steps, max_horizon = max(n_steps), max(horizons)
     rows: list[dict[str, Any]] = []
     total = len(tasks) * len(confoundings) * len(seeds) * len(models) * len(n_steps)
@@ -86,6 +92,7 @@ def run_benchmark(
                     data = {"confounded": collect(env, max_steps, seed)}
                     held_out = collect(make_env(task, structure, episode_length, env_kwargs), eval_steps, seed + 10_000)
                     truth = interventional_truth(env, held_out, max_horizon, n_starts, mc_samples, seed)
+                    obs_std = held_out.transitions.next_obs.std(axis=0)
                     if "oracle" in models:
                         plain = make_env(task, structure, episode_length, env_kwargs, action_confounding=0.0)
                         data["unconfounded"] = collect(plain, max_steps, seed)
@@ -102,7 +109,7 @@ def run_benchmark(
                             start = time.perf_counter()
                             stats = model.fit(source.index(slice(0, n)))
                             fit_seconds = time.perf_counter() - start
-                            error = kstep_error(model, truth)
+                            error = kstep_error(model, truth, protocol, n_rollouts, seed + 20_000, obs_std)
                             for horizon in horizons:
                                 rows.append(
                                     {
@@ -115,6 +122,10 @@ def run_benchmark(
                                         "mse": float(error.mse[horizon - 1]),
                                         "reward_mse": float(error.reward_mse[horizon - 1]),
                                         "truth_floor": float(error.truth_floor[horizon - 1]),
+                                        "mse_standardised": float(error.mse_standardised[horizon - 1]),
+                                        "floor_standardised": float(error.floor_standardised[horizon - 1]),
+                                        "reward_floor": float(error.reward_floor[horizon - 1]),
+                                        "protocol": protocol,
                                         "fit_seconds": float(fit_seconds),
                                         "epochs": int(stats["epochs"]),
                                     }
@@ -131,6 +142,7 @@ def aggregate(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     out = []
     for (task, structure, model, n, horizon), group in cells.items():
         mse = np.array([r["mse"] for r in group])
+        standardised = np.array([r.get("mse_standardised", np.nan) for r in group])
         out.append(
             {
                 "aggregate": True,
@@ -142,7 +154,12 @@ def aggregate(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
                 "n_seeds": len(group),
                 "mse_mean": float(mse.mean()),
                 "mse_std": float(mse.std()),
+                "mse_standardised_mean": float(standardised.mean()),
+                "mse_standardised_std": float(standardised.std()),
+                "reward_mse_mean": float(np.mean([r["reward_mse"] for r in group])),
                 "truth_floor": float(np.mean([r["truth_floor"] for r in group])),
+                "floor_standardised": float(np.mean([r.get("floor_standardised", np.nan) for r in group])),
+                "protocol": group[0].get("protocol", "mean"),
                 "fit_seconds_mean": float(np.mean([r["fit_seconds"] for r in group])),
             }
         )
@@ -159,19 +176,48 @@ def _cells(n_steps: Sequence[int], horizons: Sequence[int], grid: bool = False) 
 def markdown_report(
     aggregates: Sequence[dict[str, Any]], n_steps: Sequence[int], horizons: Sequence[int], grid: bool = False
 ) -> str:
-    """Tables of mean ± std per structure (rows model × (n_steps, horizon), columns task), plus DPC's ratios."""
+    """
+    Tables of mean ± std per structure (rows model × (n_steps, horizon), columns task; each cell the raw MSE and, in
+    brackets, the MSE in standardised units), a row with a perfect model's error under the protocol, and DPC's
+    ratios.
+    """
     index = {(a["task"], a["confounding"], a["model"], a["n_steps"], a["horizon"]): a for a in aggregates}
     tasks = list(dict.fromkeys(a["task"] for a in aggregates))
     models = [m for m in MODELS if any(a["model"] == m for a in aggregates)]
     lines: list[str] = []
+    protocols = sorted({a.get("protocol", "mean") for a in aggregates})
     for structure in dict.fromkeys(a["confounding"] for a in aggregates):
-        lines += [f"### confounding = {structure}", "", "| model | env steps (horizon) | " + " | ".join(tasks) + " |"]
+        lines += [
+            f"### confounding = {structure}",
+            "",
+            f"Protocol: {', '.join(protocols)}. Cells: raw MSE mean ± std over seeds [standardised units].",
+            "",
+            "| model | env steps (horizon) | " + " | ".join(tasks) + " |",
+        ]
         lines.append("|---|---|" + "---|" * len(tasks))
         for model in models:
             for n, h in _cells(n_steps, horizons, grid):
                 cells = [index.get((t, structure, model, n, h)) for t in tasks]
-                text = [f"{c['mse_mean']:.3f} ± {c['mse_std']:.3f}" if c else "–" for c in cells]
+                text = [
+                    f"{c['mse_mean']:.3f} ± {c['mse_std']:.3f} [{c.get('mse_standardised_mean', float('nan')):.3f}]"
+                    if c
+                    else "–"
+                    for c in cells
+                ]
                 lines.append(f"| {model} | {n} ({h}) | " + " | ".join(text) + " |")
+        for n, h in _cells(n_steps, horizons, grid):
+            floors = [
+                [a for a in aggregates if (a["task"], a["confounding"], a["n_steps"], a["horizon"]) == (t, structure, n, h)]
+                for t in tasks
+            ]
+            text = [
+                f"{np.mean([a['truth_floor'] for a in f]):.4f} "
+                f"[{np.mean([a.get('floor_standardised', np.nan) for a in f]):.4f}]"
+                if f
+                else "–"
+                for f in floors
+            ]
+            lines.append(f"| perfect model (floor) | {n} ({h}) | " + " | ".join(text) + " |")
         if {"naive", "dpc"} <= set(models):
             lines += ["", "DPC / naive error ratio / share of the removable bias removed, (naive − dpc) / (naive − oracle):"]
             lines.append("")
@@ -209,6 +255,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mc-samples", type=int, default=50, help="oracle Monte-Carlo copies per start (M)")
     parser.add_argument("--episode-length", type=int, default=200, help="steps per collected episode")
     parser.add_argument("--eval-steps", type=int, default=2000, help="held-out steps the start states come from")
+    parser.add_argument("--protocol", default="monte_carlo", choices=PROTOCOLS, help="model rollout protocol")
+    parser.add_argument("--rollouts", type=int, default=32, help="sampled model rollouts per start (monte_carlo)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest here)")
     parser.add_argument("--json", default=None, help="write the rows (and aggregates) here")
     parser.add_argument("--markdown", default=None, help="write the tables here")
@@ -253,6 +301,8 @@ def main(argv: list[str] | None = None) -> int:
         episode_length=args.episode_length,
         eval_steps=args.eval_steps,
         progress=not args.no_progress,
+        protocol=args.protocol,
+        n_rollouts=args.rollouts,
     )
     return _write_outputs(rows, args.n_steps, args.horizons, args, command)
 

@@ -16,20 +16,10 @@ from matplotlib.figure import Figure
 
 from sb3_dpc.data import collect
 from sb3_dpc.envs.confounding import CONFOUNDING_STRUCTURES
+from sb3_dpc.evaluation import sampled_rollouts
 from sb3_dpc.model_error import make_env
 from sb3_dpc.utils import parse_key_values
 from sb3_dpc.world_models import make_world_model
-from sb3_dpc.world_models.base import WorldModel
-
-
-def sampled_rollouts(model: WorldModel, start_obs: np.ndarray, actions: np.ndarray, n: int, seed: int) -> np.ndarray:
-    """(n, k, obs_dim) rollouts of ``model.sample`` from one start under one open-loop action sequence."""
-    rng = np.random.default_rng(seed)
-    obs, out = np.repeat(start_obs[None].astype(np.float32), n, axis=0), []
-    for action in actions:
-        obs, _ = model.sample(obs, np.repeat(action[None].astype(np.float32), n, axis=0), rng)
-        out.append(obs)
-    return np.stack(out, axis=1)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -64,7 +54,10 @@ def main(argv: list[str] | None = None) -> int:
             name, data.obs.shape[1], data.action.shape[1], data.proxy_w.shape[1], seed=args.seed, **model_kwargs
         )
         model.fit(data)
-        curves[label] = sampled_rollouts(model, held_out.transitions.obs[start], actions, args.rollouts, args.seed)
+        rollouts, _ = sampled_rollouts(
+            model, held_out.transitions.obs[start][None], actions[None], args.rollouts, np.random.default_rng(args.seed)
+        )
+        curves[label] = rollouts[:, 0]
     fig = Figure(figsize=(7, 4))
     ax = fig.subplots()
     steps = np.arange(1, args.horizon + 1)

@@ -8,7 +8,16 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import sb3_dpc  # noqa: F401
-from sb3_dpc.envs import CONFOUNDING_STRUCTURES, LINEAR_ENV_ID, TASKS, ConfoundedLinearEnv, ConfoundedMujocoEnv, env_id_for
+from sb3_dpc.envs import (
+    CONFOUNDING_STRUCTURES,
+    LINEAR_ENV_ID,
+    TASKS,
+    ConfoundedLinearEnv,
+    ConfoundedMujocoEnv,
+    ConfoundingProcess,
+    env_id_for,
+)
+from sb3_dpc.envs.scales import DEFAULT_STATE_CONFOUNDING, NATURAL_VELOCITY_SPREAD, natural_velocity_spread
 
 CONFOUNDED = [s for s in CONFOUNDING_STRUCTURES if s != "none"]
 
@@ -95,8 +104,8 @@ def test_reflex_present_iff_kappa_positive(env_id: str) -> None:
     assert corr > 0.3
 
 
-def _displacement(env_id: str, kappa: float, n_steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    env = gym.make(env_id, action_confounding=kappa, reward_confounding=0.0, terminate_when_unhealthy=False)
+def _displacement(env_id: str, kappa: float, n_steps: int, **kwargs: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    env = gym.make(env_id, action_confounding=kappa, reward_confounding=0.0, terminate_when_unhealthy=False, **kwargs)
     data = rollout(env, n_steps, seed=1)
     physics = np.array([env.unwrapped.physics_step(s, a) for s, a in zip(data["sim_state"], data["applied"], strict=True)])
     return data["applied"], data["next_obs"] - physics, data["next_obs"] - data["obs"]
@@ -107,20 +116,23 @@ def _slopes(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.linalg.lstsq(design, y, rcond=None)[0][:-1]
 
 
-def test_paper_confounding_is_real_and_removed_by_intervention() -> None:
-    """Hopper, paper structure, rho = 0: the displaced velocity coordinates (obs[5:]) respond to U, which the
-    reflex ties to the executed action; under kappa = 0 that tie is cut."""
-    applied, displacement, change = _displacement(env_id_for("Hopper"), 1.0, 1500)
-    applied0, displacement0, change0 = _displacement(env_id_for("Hopper"), 0.0, 1500)
-    velocity = slice(5, 11)
-    slope = _slopes(applied, displacement[:, velocity])
-    slope0 = _slopes(applied0, displacement0[:, velocity])
-    # shift = sum(U) and A ~ a + 0.5 Z + 0.5 U: each action coordinate predicts sum(U) with slope ~1.
-    assert np.abs(slope).mean() > 0.5
-    assert np.abs(slope0).mean() < 0.1
-    # The observed next-state change (what a naive model regresses) has a different action slope under kappa = 1.
-    bias = _slopes(applied, change[:, velocity]) - _slopes(applied0, change0[:, velocity])
-    assert np.abs(bias).mean() > 0.3
+@pytest.mark.parametrize("effect", ["actuated_velocity", "velocity"])
+def test_paper_confounding_is_real_and_removed_by_intervention(effect: str) -> None:
+    """Hopper, paper structure, rho = 0: the displaced coordinates respond to U, which the reflex ties to the
+    executed action; under kappa = 0 that tie is cut."""
+    applied, displacement, change = _displacement(env_id_for("Hopper"), 1.0, 1500, state_effect=effect)
+    applied0, displacement0, change0 = _displacement(env_id_for("Hopper"), 0.0, 1500, state_effect=effect)
+    displaced = slice(8, 11) if effect == "actuated_velocity" else slice(5, 11)
+    # shift = sum(U) and A ~ a + 0.5 Z + 0.5 U: the summed action predicts the displacement.
+    corr = np.corrcoef(applied.sum(axis=1), displacement[:, displaced].sum(axis=1))[0, 1]
+    corr0 = np.corrcoef(applied0.sum(axis=1), displacement0[:, displaced].sum(axis=1))[0, 1]
+    assert corr > 0.4 and abs(corr0) < 0.1
+    # The observed next-state change (what a naive model regresses) has a different action slope under kappa = 1,
+    # by about the displacement's own slope on the action (up to the physics' response to the different actions).
+    bias = _slopes(applied, change[:, displaced]) - _slopes(applied0, change0[:, displaced])
+    own = _slopes(applied, displacement[:, displaced])
+    assert np.abs(own).mean() > 0.05
+    assert np.abs(bias - own).mean() < 0.35 * np.abs(own).mean() + 0.02
 
 
 @pytest.mark.parametrize("task", ["HalfCheetah", "Swimmer", "Ant"])
@@ -218,6 +230,78 @@ def test_state_effect_moves_the_documented_coordinates(effect: str) -> None:
         np.testing.assert_allclose(positions, 0.0, atol=1e-12)
     else:
         np.testing.assert_allclose(positions, velocities[0])
+
+
+@pytest.mark.parametrize(
+    ("task", "actuated"), [("HalfCheetah", slice(11, 17)), ("Hopper", slice(8, 11)), ("Swimmer", slice(6, 8))]
+)
+@pytest.mark.parametrize("confounder_dim", [None, 2])
+def test_actuated_velocity_lands_on_the_actuated_joints(task: str, actuated: slice, confounder_dim: int | None) -> None:
+    """c sigma_j [M U]_j on each actuated joint's velocity; positions and the root's velocities untouched."""
+    env = gym.make(env_id_for(task), action_confounding=0.0, state_confounding=0.7, confounder_dim=confounder_dim).unwrapped
+    assert env.state_effect == "actuated_velocity"
+    spread = np.array(NATURAL_VELOCITY_SPREAD[task])
+    _, info = env.reset(seed=0)
+    for t in range(5):
+        action = np.full(env.action_space.shape, 0.2)
+        saved_rng = copy.deepcopy(env.np_random)
+        draw = env.confounding.draw(saved_rng)  # the draw step() is about to make
+        next_obs, _, _, _, step_info = env.step(action)
+        footprint = next_obs - env.physics_step(info["sim_state"], action)
+        expected = np.zeros_like(footprint)
+        expected[actuated] = 0.7 * spread * (env.confounding.reflex_matrix @ draw.confounder)
+        np.testing.assert_allclose(footprint, expected, atol=1e-9, err_msg=f"step {t}")
+        info = step_info
+
+
+def test_default_state_confounding_is_the_per_task_default() -> None:
+    for task in TASKS:
+        env = gym.make(env_id_for(task)).unwrapped
+        assert env.confounding.state_confounding == DEFAULT_STATE_CONFOUNDING[task]
+        assert len(NATURAL_VELOCITY_SPREAD[task]) == env.action_space.shape[0]
+    assert gym.make(env_id_for("Hopper"), state_effect="velocity").unwrapped.confounding.state_confounding == 1.0
+
+
+def test_shipped_natural_spread_matches_a_new_measurement() -> None:
+    """The shipped unit of the channel is what benchmarks/natural_spread.py measures (1000 steps: within 15 %)."""
+    for task in ("Hopper", "HalfCheetah"):
+        np.testing.assert_allclose(
+            natural_velocity_spread(task, n_steps=1000, seed=1), NATURAL_VELOCITY_SPREAD[task], rtol=0.15
+        )
+
+
+@pytest.mark.parametrize("structure", ["paper", "complex", "completeness_violation"])
+def test_proxy_noise_scales_only_the_proxies_noise(structure: str) -> None:
+    draws = {}
+    for noise in (None, 0.0, 0.3):
+        process = ConfoundingProcess(structure, action_dim=3, proxy_noise=noise)
+        draws[noise] = [process.draw(np.random.default_rng(5)) for _ in range(1)][0]
+    default_z = 0.08 if structure == "complex" else 0.05
+    base = draws[0.0]
+    for noise, draw in draws.items():
+        np.testing.assert_array_equal(draw.confounder, base.confounder)  # the same U
+        sigma = default_z if noise is None else noise
+        z_noise = draw.proxy_z - base.proxy_z
+        if sigma > 0:
+            np.testing.assert_allclose(z_noise / sigma, (draws[0.3].proxy_z - base.proxy_z) / 0.3, rtol=1e-9)
+        assert np.all(np.abs(draw.proxy_w - base.proxy_w) <= 5 * max(sigma, 0.07) + 1e-12)
+    assert not np.allclose(draws[0.3].proxy_w, base.proxy_w)
+    # the env passes it through, and the stronger noise makes W less informative about the reflex
+    weak = rollout(gym.make(LINEAR_ENV_ID, proxy_noise=1.0), 2000, seed=0)
+    strong = rollout(gym.make(LINEAR_ENV_ID), 2000, seed=0)
+
+    def corr(data: dict[str, np.ndarray]) -> float:
+        return np.corrcoef((data["applied"] - data["action"])[:, 0], data["proxy_w"][:, 0])[0, 1]
+
+    assert corr(strong) > corr(weak) + 0.2
+
+
+@pytest.mark.parametrize("proxy_noise", [-0.1, float("inf")])
+def test_proxy_noise_is_validated(proxy_noise: float) -> None:
+    with pytest.raises(ValueError, match="proxy_noise must be"):
+        gym.make(env_id_for("Hopper"), proxy_noise=proxy_noise)
+    with pytest.raises(ValueError, match="proxy_noise must be"):
+        ConfoundedLinearEnv(proxy_noise=proxy_noise)
 
 
 def test_confounder_dim_differs_from_action_dim() -> None:

@@ -8,12 +8,15 @@ import sb3_dpc  # noqa: F401
 from sb3_dpc import model_error
 from sb3_dpc.data import collect
 from sb3_dpc.envs import LINEAR_ENV_ID, env_id_for
-from sb3_dpc.evaluation import interventional_truth, kstep_error, open_loop_rollout
+from sb3_dpc.evaluation import interventional_truth, kstep_error, open_loop_rollout, sampled_rollouts
 from sb3_dpc.world_models.base import Transitions
 
 
 class AnalyticModel:
-    """A 'world model' that predicts the closed-form interventional mean of ConfoundedLinear-v0 (noise-free)."""
+    """
+    A perfect 'world model' of ConfoundedLinear-v0 under do(A = a): ``predict`` is the closed-form one-step mean,
+    ``sample`` a draw of the true interventional transition (fresh U, kappa = 0); ``bias`` offsets both.
+    """
 
     def __init__(self, env: gym.Env, bias: float = 0.0):
         self.env, self.bias = env.unwrapped, bias
@@ -22,6 +25,15 @@ class AnalyticModel:
         shift_mean, _ = self.env.shift_moments()
         next_obs = obs @ self.env.transition_matrix.T + np.clip(action, -1, 1) @ self.env.control_matrix.T + shift_mean
         reward = -0.1 * (obs**2).sum(-1) - 0.1 * (np.clip(action, -1, 1) ** 2).sum(-1)
+        return next_obs + self.bias, reward
+
+    def sample(self, obs: np.ndarray, action: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        env, applied = self.env, np.clip(action, -1, 1).astype(np.float64)
+        next_obs, reward = np.empty(obs.shape), np.empty(len(obs))
+        for i, (s, a) in enumerate(zip(obs.astype(np.float64), applied, strict=True)):
+            draw = env.confounding.draw(rng)
+            reward[i] = env._reward(s, a) + env.confounding.reward_shift(draw)
+            next_obs[i] = env._step_state(s, a, env.confounding.state_shift(draw), rng)
         return next_obs + self.bias, reward
 
 
@@ -43,14 +55,38 @@ def test_kstep_error_of_exact_model_is_the_monte_carlo_floor() -> None:
     env = gym.make(LINEAR_ENV_ID)
     held_out = collect(env, 600, seed=1)
     truth = interventional_truth(env, held_out, horizon=4, n_starts=40, n_samples=200, seed=0)
-    exact = kstep_error(AnalyticModel(env), truth)
-    biased = kstep_error(AnalyticModel(env, bias=0.5), truth)
+    exact = kstep_error(AnalyticModel(env), truth, protocol="mean")
+    biased = kstep_error(AnalyticModel(env, bias=0.5), truth, protocol="mean")
     assert exact.mse.shape == (4,)
     # An exact model's squared error is the Monte-Carlo noise of the truth: mean of se^2 (within sampling error).
     np.testing.assert_allclose(exact.mse, exact.truth_floor, rtol=0.5)
     # A constant 0.5 offset adds 0.25 at step 1 (later steps also carry it through the dynamics).
     assert biased.mse[0] == pytest.approx(0.25 + exact.mse[0], rel=0.2)
     assert np.all(biased.mse > exact.mse + 0.1)
+
+
+def test_monte_carlo_protocol_perfect_model_sits_on_its_floor() -> None:
+    """A perfect sampler's error under the Monte-Carlo protocol is its reported floor, Var (1/N + 1/M), within the
+    standard error over start states; a biased one is well above it."""
+    env = gym.make(LINEAR_ENV_ID, reward_confounding=0.3)
+    held_out = collect(env, 800, seed=2)
+    truth = interventional_truth(env, held_out, horizon=3, n_starts=150, n_samples=40, seed=0)
+    exact = kstep_error(AnalyticModel(env), truth, protocol="monte_carlo", n_rollouts=20, seed=3)
+    samples, _ = sampled_rollouts(AnalyticModel(env), truth.start_obs, truth.actions, 20, np.random.default_rng(3))
+    per_start = ((samples.mean(axis=0) - truth.obs) ** 2).mean(axis=2)  # (n, k), what exact.mse averages
+    np.testing.assert_allclose(per_start.mean(axis=0), exact.mse)
+    standard_error = per_start.std(axis=0, ddof=1) / np.sqrt(len(per_start))
+    assert np.all(np.abs(exact.mse - exact.truth_floor) < 3 * standard_error)
+    assert np.all(exact.truth_floor > 0)
+    np.testing.assert_allclose(exact.truth_floor, (truth.obs_se**2).mean(axis=(0, 2)) * (1 + 40 / 20))
+    assert exact.reward_mse[0] < 3 * exact.reward_floor[0]
+    biased = kstep_error(AnalyticModel(env, bias=0.3), truth, protocol="monte_carlo", n_rollouts=20, seed=3)
+    assert biased.mse[0] == pytest.approx(0.09 + exact.mse[0], rel=0.2)
+    # standardised units divide each coordinate by its std
+    std = truth.start_obs.std(axis=0)
+    assert exact.mse_standardised[0] == pytest.approx((((samples.mean(0) - truth.obs) / std) ** 2).mean(axis=(0, 2))[0])
+    with pytest.raises(ValueError, match="protocol must be one of"):
+        kstep_error(AnalyticModel(env), truth, protocol="exact")
 
 
 def test_open_loop_rollout_shapes() -> None:
@@ -76,6 +112,8 @@ def test_model_error_cli_writes_rows_and_table(tmp_path) -> None:
     assert all(np.isfinite(r["mse"]) and r["mse"] >= 0 for r in plain)
     table = out_md.read_text()
     assert table.startswith("Command: `python -m sb3_dpc.model_error") and "| naive | 300 (1) |" in table
+    assert "| perfect model (floor) | 300 (1) |" in table
+    assert all(r["protocol"] == "monte_carlo" and r["truth_floor"] > 0 and r["mse_standardised"] >= 0 for r in plain)
 
 
 def test_model_error_cli_rejects_bad_input() -> None:

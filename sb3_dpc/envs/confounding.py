@@ -11,6 +11,11 @@ from typing import NamedTuple
 import numpy as np
 
 CONFOUNDING_STRUCTURES: tuple[str, ...] = ("paper", "complex", "exclusion_violation", "completeness_violation", "none")
+_HERMITE_NODES, _HERMITE_WEIGHTS = np.polynomial.hermite_e.hermegauss(80)  # E[f(U)], U ~ N(0, 1)
+
+
+def _gaussian_expectation(values: np.ndarray) -> float:
+    return float((_HERMITE_WEIGHTS * values).sum() / np.sqrt(2 * np.pi))
 
 
 class ConfounderDraw(NamedTuple):
@@ -46,6 +51,9 @@ class ConfoundingProcess:
     :param structure_seed: seeds the per-instance constants (the complex structure's frequencies Omega and
         phases phi, and the du -> da reflex matrix when du != da). Envs built with the same kwargs share them,
         so a training env and its kappa = 0 deployment env are the same environment.
+    :param proxy_noise: std of the N(0, sigma^2) terms of Z and W (>= 0). ``None`` keeps the seed's values: 0.05
+        for every structure but ``complex`` (0.08 on Z, 0.07 on W). Larger values weaken the proxies; the
+        standard-normal draws behind the noise are the same for every value, so only the noise's scale changes.
     """
 
     def __init__(
@@ -57,6 +65,7 @@ class ConfoundingProcess:
         state_confounding: float = 1.0,
         reward_confounding: float = 0.0,
         structure_seed: int = 0,
+        proxy_noise: float | None = None,
     ):
         if structure not in CONFOUNDING_STRUCTURES:
             raise ValueError(f"confounding must be one of {CONFOUNDING_STRUCTURES}, got {structure!r}")
@@ -70,6 +79,8 @@ class ConfoundingProcess:
         ):
             if not np.isfinite(value) or value < 0:
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        if proxy_noise is not None and (not np.isfinite(proxy_noise) or proxy_noise < 0):
+            raise ValueError(f"proxy_noise must be a finite number >= 0 or None (the seed's values), got {proxy_noise!r}")
         self.structure = structure
         self.action_dim = int(action_dim)
         self.confounder_dim = int(confounder_dim)
@@ -77,6 +88,11 @@ class ConfoundingProcess:
         self.state_confounding = float(state_confounding)
         self.reward_confounding = float(reward_confounding)
         self.structure_seed = int(structure_seed)
+        self.proxy_noise = None if proxy_noise is None else float(proxy_noise)
+        # Seed H.2-H.4: N(0, 0.05^2) on Z and W, except complex (eq. 26-28): N(0, 0.08^2) on Z, N(0, 0.07^2) on W.
+        default_z, default_w = (0.08, 0.07) if structure == "complex" else (0.05, 0.05)
+        self.proxy_z_noise = default_z if proxy_noise is None else self.proxy_noise
+        self.proxy_w_noise = default_w if proxy_noise is None else self.proxy_noise
 
         constants = np.random.default_rng(self.structure_seed)
         # Seed H.4.1: Omega ~ U[0.8, 1.6], phi ~ U[0, pi/2], drawn once per instance (one per U coordinate).
@@ -88,6 +104,7 @@ class ConfoundingProcess:
         else:
             matrix = constants.standard_normal((self.action_dim, self.confounder_dim))
             self.reflex_matrix = matrix / np.linalg.norm(matrix, axis=1, keepdims=True)
+        self._term_mean = self.shift_term_moments()[0]
 
     @property
     def proxy_dim(self) -> int:
@@ -113,15 +130,16 @@ class ConfoundingProcess:
                 + 0.9 * np.cos((self.omega + 0.3) * u)
                 + 0.25 * psi**2
                 + 0.1 * u**3
-                + rng.normal(0.0, 0.08, du)
+                + self.proxy_z_noise * rng.standard_normal(du)
             )
             # Seed eq. 27-28
             psi_w = _psi_w(u)
-            w = 0.55 * psi_w + 0.2 * psi_w**2 + 0.85 * np.sin(1.1 * u) + 0.6 * np.cos(0.9 * psi_w) + rng.normal(0.0, 0.07, du)
+            w = 0.55 * psi_w + 0.2 * psi_w**2 + 0.85 * np.sin(1.1 * u) + 0.6 * np.cos(0.9 * psi_w)
+            w = w + self.proxy_w_noise * rng.standard_normal(du)
         else:
-            # Seed H.2: Z = tanh(U) + N(0, 0.05^2), W = tanh(U) + 0.2 U^2 + N(0, 0.05^2)
-            z = np.tanh(u) + rng.normal(0.0, 0.05, du)
-            w_noise = rng.normal(0.0, 0.05, du)
+            # Seed H.2: Z = tanh(U) + N(0, 0.05^2), W = tanh(U) + 0.2 U^2 + N(0, 0.05^2) (0.05: proxy_noise)
+            z = np.tanh(u) + self.proxy_z_noise * rng.standard_normal(du)
+            w_noise = self.proxy_w_noise * rng.standard_normal(du)
             if self.structure == "completeness_violation":
                 # Seed H.4.3: W = 0.1 + N(0, 0.05^2) carries no information on U.
                 w = 0.1 + w_noise
@@ -165,21 +183,52 @@ class ConfoundingProcess:
             return draw.proxy_w + 0.1 * (self.reflex_matrix.T @ applied_action)
         return draw.proxy_w
 
-    def state_shift(self, draw: ConfounderDraw) -> float:
+    def shift_terms(self, draw: ConfounderDraw) -> np.ndarray:
         """
-        The scalar displacement c * shift(U) added to the displaced coordinates (DESIGN.md §2 step 5):
-        paper sum_i U_i (seed H.2), complex sum_i psi(U_i) (seed eq. 29), exclusion violation
-        sum_i U_i + 0.5 sum_i Z_i (seed H.4.2).
+        The per-coordinate terms of shift(U) (DESIGN.md §2 step 5), (du,): paper U_i (seed H.2), complex psi(U_i)
+        (seed eq. 29), exclusion violation U_i + 0.5 Z_i (seed H.4.2); zeros for ``none``.
         """
         if self.structure == "none":
-            return 0.0
+            return np.zeros(self.confounder_dim)
         if self.structure == "complex":
-            shift = _psi(draw.confounder).sum()
-        else:
-            shift = draw.confounder.sum()
+            return _psi(draw.confounder)
         if self.structure == "exclusion_violation":
-            shift += 0.5 * draw.proxy_z.sum()
-        return float(self.state_confounding * shift)
+            return draw.confounder + 0.5 * draw.proxy_z
+        return draw.confounder
+
+    def state_shift(self, draw: ConfounderDraw) -> float:
+        """The scalar displacement c * shift(U) = c * sum_i shift_terms(U)_i (the ``velocity`` / ``all`` channels)."""
+        return float(self.state_confounding * self.shift_terms(draw).sum())
+
+    def action_aligned_shift(self, draw: ConfounderDraw) -> np.ndarray:
+        """
+        The centred per-action displacement c * M (t(U) - E[t(U)]), (da,): t = :meth:`shift_terms`, M the reflex
+        matrix (the identity when du = da), so the confounder pushes actuated joint j as its reflex pushes action j
+        (the ``actuated_velocity`` channel).
+        """
+        terms = self.shift_terms(draw) - self._term_mean
+        return self.state_confounding * (self.reflex_matrix @ terms)
+
+    def shift_term_moments(self) -> tuple[float, float]:
+        """Mean and variance of one term of :meth:`shift_terms` (Gauss-Hermite quadrature over U_i ~ N(0, 1))."""
+        if self.structure == "none":
+            return 0.0, 0.0
+        u = _HERMITE_NODES
+        if self.structure == "complex":
+            term, extra_var = _psi(u), 0.0
+        elif self.structure == "exclusion_violation":
+            # U + 0.5 Z, Z = tanh(U) + N(0, sigma_Z^2)
+            term, extra_var = u + 0.5 * np.tanh(u), 0.25 * self.proxy_z_noise**2
+        else:
+            term, extra_var = u, 0.0
+        mean = _gaussian_expectation(term)
+        return mean, _gaussian_expectation(term**2) - mean**2 + extra_var
+
+    def shift_moments(self) -> tuple[float, float]:
+        """Mean and variance of the scalar displacement c * shift(U)."""
+        mean, var = self.shift_term_moments()
+        du, c = self.confounder_dim, self.state_confounding
+        return c * du * mean, c**2 * du * var
 
     def reward_shift(self, draw: ConfounderDraw) -> float:
         """Seed H.4.4: R_t += rho * sum_i U_i."""

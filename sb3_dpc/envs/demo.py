@@ -9,20 +9,23 @@ correlation vanishes.
 
 import argparse
 import sys
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
 import sb3_dpc  # noqa: F401  (registers the envs)
 from sb3_dpc.envs.confounding import CONFOUNDING_STRUCTURES
-from sb3_dpc.envs.registration import resolve_env_id
+from sb3_dpc.envs.mujoco_env import STATE_EFFECTS
+from sb3_dpc.envs.registration import LINEAR_ENV_ID, resolve_env_id
 
 
-def run_demo(env_id: str, n_steps: int, seed: int, **env_kwargs: float | str) -> dict[str, float]:
+def run_demo(env_id: str, n_steps: int, seed: int, **env_kwargs: float | str) -> dict[str, Any]:
     """
     Step a uniform random policy for ``n_steps`` and measure the confounding.
 
-    :return: episode count, mean return and length, and corr(sum of executed action, sum of displacement)
+    :return: episode count, mean return and length, corr(sum of executed action, sum of displacement), and the
+        outcome channel and its scale c
     """
     env = gym.make(env_id, **env_kwargs)
     env.action_space.seed(seed)
@@ -45,6 +48,8 @@ def run_demo(env_id: str, n_steps: int, seed: int, **env_kwargs: float | str) ->
             lengths.append(episode_length)
             episode_return, episode_length = 0.0, 0
             obs, info = env.reset()
+    channel = getattr(env.unwrapped, "state_effect", "additive (every state coordinate)")
+    c = env.unwrapped.confounding.state_confounding
     env.close()
     corr = np.corrcoef(action_sums, displacement_sums)[0, 1] if np.std(displacement_sums) > 0 else 0.0
     return {
@@ -53,6 +58,8 @@ def run_demo(env_id: str, n_steps: int, seed: int, **env_kwargs: float | str) ->
         "mean_length": float(np.mean(lengths)) if lengths else float("nan"),
         "mean_reflex": float(np.mean(reflex_sizes)),
         "corr_action_displacement": float(corr),
+        "state_effect": channel,
+        "state_confounding": c,
     }
 
 
@@ -63,23 +70,31 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--confounding", default="paper", choices=CONFOUNDING_STRUCTURES)
     parser.add_argument("--action-confounding", type=float, default=1.0, help="kappa (0 = intervention)")
-    parser.add_argument("--state-confounding", type=float, default=1.0, help="c")
+    parser.add_argument("--state-confounding", type=float, default=None, help="c (default: the env's, per task)")
+    parser.add_argument("--state-effect", default=None, choices=STATE_EFFECTS, help="outcome channel (default: the env's)")
+    parser.add_argument("--proxy-noise", type=float, default=None, help="std of the proxies' noise (default: the seed's)")
     parser.add_argument("--reward-confounding", type=float, default=0.0, help="rho")
     args = parser.parse_args(argv)
     try:
         env_id = resolve_env_id(args.env)
+        optional = {"state_confounding": args.state_confounding, "proxy_noise": args.proxy_noise}
+        if args.state_effect is not None:
+            if env_id == LINEAR_ENV_ID:
+                raise ValueError(f"--state-effect applies to the MuJoCo tasks, not {LINEAR_ENV_ID}")
+            optional["state_effect"] = args.state_effect
         stats = run_demo(
             env_id,
             args.n_steps,
             args.seed,
             confounding=args.confounding,
             action_confounding=args.action_confounding,
-            state_confounding=args.state_confounding,
             reward_confounding=args.reward_confounding,
+            **{key: value for key, value in optional.items() if value is not None},
         )
     except ValueError as error:
         parser.error(str(error))
     print(f"{env_id}  confounding={args.confounding}  kappa={args.action_confounding}  steps={args.n_steps}")
+    print(f"  outcome channel: {stats['state_effect']}, c = {stats['state_confounding']}")
     print(f"  episodes finished: {stats['episodes']}  mean return: {stats['mean_return']:.2f}", end="")
     print(f"  mean length: {stats['mean_length']:.1f}")
     print(f"  mean |applied - agent action|: {stats['mean_reflex']:.3f}")

@@ -18,11 +18,6 @@ from sb3_dpc.envs.mujoco_env import InterventionalMean, monte_carlo_mean
 from sb3_dpc.envs.termination import TerminationFn, never
 
 LINEAR_TASK_CODE = -1.0  # sim_state[0] of the analytic env (MuJoCo tasks use their index in TASKS)
-_HERMITE_NODES, _HERMITE_WEIGHTS = np.polynomial.hermite_e.hermegauss(80)  # E[f(U)], U ~ N(0, 1)
-
-
-def _gaussian_expectation(values: np.ndarray) -> float:
-    return float((_HERMITE_WEIGHTS * values).sum() / np.sqrt(2 * np.pi))
 
 
 class ConfoundedLinearEnv(gym.Env):
@@ -39,6 +34,7 @@ class ConfoundedLinearEnv(gym.Env):
     :param noise_std: sigma, the transition noise
     :param spectral_radius: of F, in (0, 1) so the system is stable
     :param structure_seed: seeds F, G and the confounding constants
+    :param proxy_noise: std of the noise terms of Z and W (None: the seed's values), as for ``ConfoundedMujoco-v0``
     """
 
     metadata = {"render_modes": []}
@@ -55,6 +51,7 @@ class ConfoundedLinearEnv(gym.Env):
         noise_std: float = 0.05,
         spectral_radius: float = 0.9,
         structure_seed: int = 0,
+        proxy_noise: float | None = None,
     ):
         if state_dim < 1 or action_dim < 1:
             raise ValueError(f"state_dim and action_dim must be >= 1, got {state_dim} and {action_dim}")
@@ -72,6 +69,7 @@ class ConfoundedLinearEnv(gym.Env):
             state_confounding=state_confounding,
             reward_confounding=reward_confounding,
             structure_seed=structure_seed,
+            proxy_noise=proxy_noise,
         )
         constants = np.random.default_rng([structure_seed, 1])
         f = constants.standard_normal((state_dim, state_dim))
@@ -156,22 +154,8 @@ class ConfoundedLinearEnv(gym.Env):
         return obs, reward
 
     def shift_moments(self) -> tuple[float, float]:
-        """Mean and variance of the displacement c * shift(U) (Gauss-Hermite quadrature over each U_i)."""
-        process, u = self.confounding, _HERMITE_NODES
-        if process.structure == "none":
-            return 0.0, 0.0
-        if process.structure == "complex":
-            v = u - 0.5
-            term = v**4 / 40.0 + np.exp(-2.5 * v**2) + v / 6.0
-            extra_var = 0.0
-        elif process.structure == "exclusion_violation":
-            term, extra_var = u + 0.5 * np.tanh(u), 0.25 * 0.05**2  # U + 0.5 Z, Z = tanh(U) + N(0, 0.05^2)
-        else:
-            term, extra_var = u, 0.0
-        mean = _gaussian_expectation(term)
-        var = _gaussian_expectation(term**2) - mean**2 + extra_var
-        du, c = process.confounder_dim, process.state_confounding
-        return c * du * mean, c**2 * du * var
+        """Mean and variance of the displacement c * shift(U) (:meth:`ConfoundingProcess.shift_moments`)."""
+        return self.confounding.shift_moments()
 
     def analytic_interventional_mean(self, obs: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """

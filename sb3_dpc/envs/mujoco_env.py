@@ -14,10 +14,11 @@ import numpy as np
 from gymnasium import spaces
 
 from sb3_dpc.envs.confounding import ConfounderDraw, ConfoundingProcess
+from sb3_dpc.envs.scales import DEFAULT_STATE_CONFOUNDING, NATURAL_VELOCITY_SPREAD, actuated_dofs
 from sb3_dpc.envs.termination import TerminationFn, termination_fn_for
 
 TASKS: tuple[str, ...] = ("Swimmer", "Hopper", "HalfCheetah", "Ant", "Walker2d", "InvertedPendulum", "InvertedDoublePendulum")
-STATE_EFFECTS: tuple[str, ...] = ("velocity", "all")
+STATE_EFFECTS: tuple[str, ...] = ("actuated_velocity", "velocity", "all")
 # Leading qpos entries the -v5 observation drops when exclude_current_positions_from_observation=True.
 _EXCLUDED_POSITIONS = {"Swimmer": 2, "Hopper": 1, "HalfCheetah": 1, "Ant": 2, "Walker2d": 1}
 _STATE_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
@@ -50,10 +51,21 @@ class ConfoundedMujocoEnv(gym.Env):
     """
     A MuJoCo task whose executed action and next state share a hidden confounder.
 
-    Per step (DESIGN.md §2): U ~ N(0, I); proxies Z, W by ``confounding``; executed action
-    A = clip(a + kappa (0.5 Z + 0.5 U)); the simulator steps with A; the state is displaced by c * shift(U) on the
-    generalized velocities (``state_effect="velocity"``) or on every observed qpos and qvel coordinate (``"all"``);
-    termination is evaluated after the displacement; R += rho * sum(U).
+    Per step (DESIGN.md §2, README "Environments"): U ~ N(0, I); proxies Z, W by ``confounding``; executed action
+    A = clip(a + kappa (0.5 Z + 0.5 U)); the simulator steps with A; then the simulator state is displaced by the
+    outcome channel ``state_effect``:
+
+    - ``"actuated_velocity"`` (default): the velocity of the joint driven by actuator j gets
+      c * sigma_j * [M (t(U) - E t(U))]_j, with t(U) the per-coordinate terms of shift(U) (paper U_i, complex
+      psi(U_i), exclusion violation U_i + 0.5 Z_i), M the reflex matrix (identity when du = da: U_j pushes joint j
+      as its reflex pushes action j) and sigma_j the joint's natural per-step velocity change
+      (:data:`~sb3_dpc.envs.scales.NATURAL_VELOCITY_SPREAD`). The root's degrees of freedom are untouched, so the
+      body's velocity cannot random-walk; the centring (it matters for ``complex`` only) keeps the displacement
+      from acting as a constant torque;
+    - ``"velocity"``: c * shift(U) on every generalized velocity (an impulse; the earlier default);
+    - ``"all"``: c * shift(U) on every observed qpos and qvel coordinate.
+
+    Termination is evaluated after the displacement; R += rho * sum(U).
 
     ``info`` carries ``proxy_w``, ``proxy_z``, ``applied_action`` and ``sim_state``: the full MuJoCo integration
     state *after* the step (``sim_state[0]`` is the task's index in ``TASKS``, the rest ``mj_getState`` with
@@ -64,11 +76,13 @@ class ConfoundedMujocoEnv(gym.Env):
     :param confounding: one of ``CONFOUNDING_STRUCTURES`` ("paper", "complex", "exclusion_violation",
         "completeness_violation", "none")
     :param action_confounding: kappa >= 0 (0 is the intervention do(A = a): deployment and evaluation)
-    :param state_confounding: c >= 0, scale of the state displacement
-    :param state_effect: "velocity" or "all"
+    :param state_confounding: c >= 0, scale of the state displacement; default (None): the task's
+        :data:`~sb3_dpc.envs.scales.DEFAULT_STATE_CONFOUNDING` for ``"actuated_velocity"``, 1.0 for the others
+    :param state_effect: the outcome channel, one of ``STATE_EFFECTS``
     :param reward_confounding: rho >= 0
     :param confounder_dim: du >= 1 (default: action dim)
     :param structure_seed: seeds the per-instance constants (complex Omega and phi, du != da reflex matrix)
+    :param proxy_noise: std of the noise terms of Z and W (>= 0; None: the seed's 0.05, complex 0.08 / 0.07)
     :param render_mode: passed to the base task
     :param base_kwargs: passed to the base task (e.g. ``terminate_when_unhealthy=False``)
     """
@@ -80,11 +94,12 @@ class ConfoundedMujocoEnv(gym.Env):
         task: str = "Hopper",
         confounding: str = "paper",
         action_confounding: float = 1.0,
-        state_confounding: float = 1.0,
-        state_effect: str = "velocity",
+        state_confounding: float | None = None,
+        state_effect: str = "actuated_velocity",
         reward_confounding: float = 0.0,
         confounder_dim: int | None = None,
         structure_seed: int = 0,
+        proxy_noise: float | None = None,
         render_mode: str | None = None,
         **base_kwargs: Any,
     ):
@@ -92,6 +107,8 @@ class ConfoundedMujocoEnv(gym.Env):
         if state_effect not in STATE_EFFECTS:
             raise ValueError(f"state_effect must be one of {STATE_EFFECTS}, got {state_effect!r}")
         self.state_effect = state_effect
+        if state_confounding is None:
+            state_confounding = DEFAULT_STATE_CONFOUNDING[self.task] if state_effect == "actuated_velocity" else 1.0
         self._base_kwargs = dict(base_kwargs)
         self.base = self._make_base(render_mode)
         self.render_mode = render_mode
@@ -106,9 +123,12 @@ class ConfoundedMujocoEnv(gym.Env):
             state_confounding=state_confounding,
             reward_confounding=reward_confounding,
             structure_seed=structure_seed,
+            proxy_noise=proxy_noise,
         )
         excluded = self.base._exclude_current_positions_from_observation if self.task in _EXCLUDED_POSITIONS else False
         self._observed_qpos_start = _EXCLUDED_POSITIONS[self.task] if excluded else 0
+        self._actuated_dofs = actuated_dofs(self.base.model)
+        self._actuated_scale = np.asarray(NATURAL_VELOCITY_SPREAD[self.task])
         self.termination_fn: TerminationFn = termination_fn_for(self.task, self.base)
         self._oracle_base: gym.Env | None = None
 
@@ -130,7 +150,10 @@ class ConfoundedMujocoEnv(gym.Env):
         shift = self.confounding.state_shift(draw)
         if shift != 0.0:
             data = base.data
-            data.qvel[:] += shift
+            if self.state_effect == "actuated_velocity":
+                data.qvel[self._actuated_dofs] += self._actuated_scale * self.confounding.action_aligned_shift(draw)
+            else:
+                data.qvel[:] += shift
             if self.state_effect == "all":
                 data.qpos[self._observed_qpos_start :] += shift
             # Recompute what the observation and the termination read (contacts, site positions, forces).
