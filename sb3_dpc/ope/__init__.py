@@ -1,7 +1,10 @@
 """Real-data off-policy evaluation with proxies (RHC, seed §4.2): data, proxy screening, policies, estimators."""
 
 from sb3_dpc.ope.data import (
+    CODINGS,
     DEFAULT_RHC_PATH,
+    OUTCOMES,
+    STANDARD_COVARIATES,
     ProximalData,
     SyntheticTruth,
     encode_rhc,
@@ -13,12 +16,16 @@ from sb3_dpc.ope.data import (
 from sb3_dpc.ope.estimators import (
     ESTIMATORS,
     DPCEstimator,
+    LinearEffect,
     MomentModel,
+    OLSEstimator,
+    P2SLSEstimator,
     PCIEstimator,
     PFQEEstimator,
     PolicyValueEstimator,
     ReplicatedValues,
     VanillaEstimator,
+    bootstrap_rows,
     make_estimator,
     replicate_values,
 )
@@ -35,10 +42,15 @@ from sb3_dpc.ope.screening import (
 )
 
 __all__ = [
+    "CODINGS",
     "DEFAULT_RHC_PATH",
     "DPCEstimator",
     "ESTIMATORS",
+    "LinearEffect",
     "MomentModel",
+    "OLSEstimator",
+    "OUTCOMES",
+    "P2SLSEstimator",
     "PCIEstimator",
     "PFQEEstimator",
     "POLICIES",
@@ -47,6 +59,7 @@ __all__ = [
     "ProximalData",
     "ReplicatedValues",
     "SEED_PROXY_W",
+    "STANDARD_COVARIATES",
     "SEED_PROXY_Z",
     "STANDARD_PROXY_W",
     "STANDARD_PROXY_Z",
@@ -54,6 +67,7 @@ __all__ = [
     "SyntheticTruth",
     "VanillaEstimator",
     "always_treat",
+    "bootstrap_rows",
     "clinicians_policy",
     "encode_rhc",
     "load_rhc",

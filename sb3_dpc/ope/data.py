@@ -2,12 +2,44 @@
 The RHC (SUPPORT right heart catheterisation) data as a one-step confounded decision problem, and a synthetic
 stand-in with the same schema and a known effect (seed §4.2, appendix I.1).
 
-State X = the baseline covariates, action A = ``swang1`` (1 = RHC), outcome Y = ``t3d30`` (days alive up to
-day 30), action-inducing proxies Z and outcome-inducing proxies W = chosen baseline covariates (they leave X).
-Post-treatment columns and identifiers are dropped. Categorical covariates are one-hot encoded (no integer codes
-inside an RBF kernel), continuous covariates standardised with the file's mean and standard deviation; a
-continuous covariate with "NA" entries is median-imputed and gets a ``<name>=NA`` indicator, a categorical one
-gets an ``NA`` level. The file is read with the ``csv`` module (no pandas dependency).
+State X = the baseline covariates, action A = ``swang1`` (1 = RHC), outcome Y (``t3d30``, days alive up to day 30,
+by default), action-inducing proxies Z and outcome-inducing proxies W = chosen baseline covariates (they leave X).
+Post-treatment columns and identifiers are never covariates. The file is read with the ``csv`` module (no pandas).
+
+Two codings of the covariates (``covariates=``):
+
+- ``"standard"`` (default): the 72 covariates of the standard analysis, the ``ATbounds::RHC`` coding after Hirano &
+  Imbens (2001) that the proximal analyses of these data use (Tchetgen Tchetgen et al. 2024, Stat. Sci.; Liu et al.
+  2024, AJE; Cui et al. 2023, JASA): X is these 72 columns less the proxies, 68 with Z = pafi1, paco21 and
+  W = ph1, hema1. They are
+
+  - 21 continuous measurements, as recorded: age, edu, das2d3pc, surv2md1, aps1, scoma1, wtkilo1, temp1, meanbp1,
+    resp1, hrt1, pafi1, paco21, ph1, wblc1, hema1, sod1, pot1, crea1, bili1, alb1;
+  - the 12 comorbidity indicators (cardiohx ... amihx), 0 / 1;
+  - one 0 / 1 dummy per non-reference level, the reference being the most frequent level of the public file:
+    sex (Male), dnr1 (No), the 10 admission diagnoses resp, card, neuro, gastr, renal, meta, hema, seps, trauma,
+    ortho (No), cat1 (ARF; 8 dummies), ca (No; Yes = localised, Metastatic), ninsclas (Private; 5), race (white;
+    black, other), income (Under $11k; 3);
+  - cat2, the secondary disease category: its "NA" means *no* secondary category and is the reference of its 6
+    dummies (not a missing value);
+  - ``wtkilo1=0``: weight recorded as 0, i.e. missing (515 patients; wtkilo1 itself stays as recorded).
+
+  adld3p (75 % "NA") and urin1 (53 % "NA") are not covariates of the standard analysis. Every other column must be
+  complete; a level outside the schema is an error.
+- ``"full"``: every baseline column (the 72 above less ``wtkilo1=0``, plus adld3p and urin1): every categorical
+  one-hot over all its levels (two levels: one indicator), a continuous covariate with "NA" entries median-imputed
+  with a ``<name>=NA`` indicator, "NA" of a categorical covariate a level of its own (77 columns with the standard
+  proxies).
+
+In both codings continuous columns (covariates and proxies) are standardised with the file's mean and standard
+deviation (no integer codes or raw scales inside an RBF kernel; a linear model's effect of A is unchanged), 0 / 1
+columns are kept as they are.
+
+Two outcomes (``outcome=``): ``"t3d30"`` (the file's days alive up to day 30: days from admission to the recorded
+death date, 30 for survivors) and ``"last_contact_30"`` = min(lstctdte - sadmdte, 30), the outcome the tutorials of
+the standard analysis compute ("survival date clipped at 30 days"). They differ for 992 of the 5735 patients: for
+981 deaths within 30 days the last contact date precedes the recorded death date (mostly by one day), and 11
+survivors were last contacted before day 30.
 """
 
 import csv
@@ -53,6 +85,37 @@ RHC_COLUMNS: tuple[str, ...] = (
 )  # fmt: skip
 REQUIRED: tuple[str, ...] = (TREATMENT, OUTCOME) + COVARIATES
 
+#: the codings of the covariates (see the module docstring)
+CODINGS: tuple[str, ...] = ("standard", "full")
+#: the outcomes: the file's t3d30, or min(lstctdte - sadmdte, 30) as the standard analysis' tutorials compute it
+OUTCOMES: tuple[str, ...] = ("t3d30", "last_contact_30")
+#: continuous covariates of the standard analysis (ATbounds::RHC, after Hirano & Imbens 2001): not adld3p, urin1
+STANDARD_CONTINUOUS: tuple[str, ...] = (
+    "age", "edu", "das2d3pc", "surv2md1", "aps1", "scoma1", "wtkilo1", "temp1", "meanbp1", "resp1", "hrt1", "pafi1",
+    "paco21", "ph1", "wblc1", "hema1", "sod1", "pot1", "crea1", "bili1", "alb1",
+)  # fmt: skip
+_NO_YES = ("No", "Yes")
+#: the admission diagnosis categories (Yes / No)
+ADMISSION_DIAGNOSES: tuple[str, ...] = ("resp", "card", "neuro", "gastr", "renal", "meta", "hema", "seps", "trauma", "ortho")
+#: categorical covariates of the standard analysis: (reference level, every level); one dummy per other level
+STANDARD_LEVELS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "sex": ("Male", ("Female", "Male")),
+    "dnr1": ("No", _NO_YES),
+    **{name: ("No", _NO_YES) for name in ADMISSION_DIAGNOSES},
+    "cat1": ("ARF", ("ARF", "CHF", "COPD", "Cirrhosis", "Colon Cancer", "Coma", "Lung Cancer", "MOSF w/Malignancy",
+                     "MOSF w/Sepsis")),
+    "ca": ("No", ("No", "Yes", "Metastatic")),
+    "ninsclas": ("Private", ("Medicaid", "Medicare", "Medicare & Medicaid", "No insurance", "Private",
+                             "Private & Medicare")),
+    "race": ("white", ("black", "other", "white")),
+    "income": ("Under $11k", ("$11-$25k", "$25-$50k", "> $50k", "Under $11k")),
+    # "NA" = no secondary disease category: the reference, not a missing value
+    "cat2": ("NA", ("NA", "Cirrhosis", "Colon Cancer", "Coma", "Lung Cancer", "MOSF w/Malignancy", "MOSF w/Sepsis")),
+}  # fmt: skip
+STANDARD_COVARIATES: tuple[str, ...] = STANDARD_CONTINUOUS + BINARY + tuple(STANDARD_LEVELS)
+#: the derived indicator of the standard coding: weight recorded as 0 (missing)
+WEIGHT_MISSING = "wtkilo1=0"
+
 #: default location of the data: ``<repo>/../shared/data/rhc/rhc.csv``
 DEFAULT_RHC_PATH = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "rhc" / "rhc.csv"
 
@@ -69,6 +132,8 @@ class ProximalData(NamedTuple):
     :param x_names: feature name of every column of ``x``
     :param z_names: feature name of every column of ``proxy_z``
     :param w_names: feature name of every column of ``proxy_w``
+    :param patient: (n,) the patient each row is (a copy of), for resamples with repeated rows; None: row i is
+        patient i
     """
 
     x: np.ndarray
@@ -79,19 +144,29 @@ class ProximalData(NamedTuple):
     x_names: tuple[str, ...]
     z_names: tuple[str, ...]
     w_names: tuple[str, ...]
+    patient: np.ndarray | None = None
 
     @property
     def n_rows(self) -> int:
         return self.x.shape[0]
 
+    @property
+    def patients(self) -> np.ndarray:
+        """(n,) the patient of every row (``patient``, or 0 ... n - 1)."""
+        return np.arange(self.n_rows) if self.patient is None else self.patient
+
     def index(self, rows: np.ndarray | slice) -> "ProximalData":
-        """The rows ``rows`` (index array, boolean mask or slice) of every array; names unchanged."""
+        """
+        The rows ``rows`` (index array, boolean mask or slice; an index may repeat, as in a bootstrap resample) of
+        every array; names unchanged, ``patient`` records which patient each new row is.
+        """
         return self._replace(
             x=self.x[rows],
             action=self.action[rows],
             outcome=self.outcome[rows],
             proxy_z=self.proxy_z[rows],
             proxy_w=self.proxy_w[rows],
+            patient=self.patients[rows],
         )
 
 
@@ -187,8 +262,8 @@ def write_rhc_csv(table: Mapping[str, np.ndarray], path: str | os.PathLike[str])
         writer.writerows(zip(*(np.asarray(table[name]).astype(str) for name in names), strict=True))
 
 
-def _encode(table: Mapping[str, np.ndarray], names: Sequence[str]) -> tuple[np.ndarray, tuple[str, ...]]:
-    """Encoded (n, d) float32 features and their names for the covariates ``names``."""
+def _encode_full(table: Mapping[str, np.ndarray], names: Sequence[str]) -> tuple[np.ndarray, tuple[str, ...]]:
+    """Encoded (n, d) float32 features and their names for the covariates ``names`` (the ``"full"`` coding)."""
     n = len(table[OUTCOME])
     features: list[np.ndarray] = []
     feature_names: list[str] = []
@@ -207,10 +282,7 @@ def _encode(table: Mapping[str, np.ndarray], names: Sequence[str]) -> tuple[np.n
         numeric[~missing] = values[~missing].astype(np.float64)
         if missing.any():
             numeric[missing] = np.median(numeric[~missing]) if (~missing).any() else 0.0
-        if name in CONTINUOUS:
-            std = numeric.std()
-            numeric = (numeric - numeric.mean()) / (std if std > 0 else 1.0)
-        features.append(numeric.astype(np.float32))
+        features.append(_standardised(numeric) if name in CONTINUOUS else numeric.astype(np.float32))
         feature_names.append(name)
         if missing.any():
             features.append(missing.astype(np.float32))
@@ -219,39 +291,133 @@ def _encode(table: Mapping[str, np.ndarray], names: Sequence[str]) -> tuple[np.n
     return matrix, tuple(feature_names)
 
 
-def proxy_candidates(table: Mapping[str, np.ndarray]) -> tuple[str, ...]:
-    """The covariates that may serve as proxies: those with no missing values, in :data:`COVARIATES` order."""
-    return tuple(name for name in COVARIATES if name in table and not np.isin(np.asarray(table[name]), MISSING).any())
+def _standardised(values: np.ndarray) -> np.ndarray:
+    std = values.std()
+    return ((values - values.mean()) / (std if std > 0 else 1.0)).astype(np.float32)
 
 
-def encode_rhc(table: Mapping[str, np.ndarray], proxy_z: Sequence[str], proxy_w: Sequence[str]) -> ProximalData:
+def _encode_standard(table: Mapping[str, np.ndarray], names: Sequence[str]) -> tuple[np.ndarray, tuple[str, ...]]:
+    """Encoded (n, d) float32 features and their names for the covariates ``names`` (the ``"standard"`` coding)."""
+    n = len(table[OUTCOME])
+    features: list[np.ndarray] = []
+    feature_names: list[str] = []
+    for name in names:
+        values = np.asarray(table[name])
+        if name in STANDARD_LEVELS:
+            reference, levels = STANDARD_LEVELS[name]
+            unknown = sorted(set(values.tolist()) - set(levels))
+            if unknown:
+                raise ValueError(
+                    f"{name} has level(s) {unknown} outside the standard coding's {list(levels)}; use covariates='full'"
+                )
+            for level in levels:
+                if level != reference:
+                    features.append((values == level).astype(np.float32))
+                    feature_names.append(f"{name}={level}")
+            continue
+        missing = np.isin(values, MISSING)
+        if missing.any():
+            raise ValueError(
+                f"{name} has {int(missing.sum())} missing value(s): the standard coding needs it complete; "
+                "use covariates='full' (median imputation with a missingness indicator)"
+            )
+        numeric = values.astype(np.float64)
+        features.append(_standardised(numeric) if name in CONTINUOUS else numeric.astype(np.float32))
+        feature_names.append(name)
+    matrix = np.stack(features, axis=1) if features else np.zeros((n, 0), np.float32)
+    return matrix, tuple(feature_names)
+
+
+def coding_covariates(covariates: str) -> tuple[str, ...]:
     """
-    Encode a validated table into X, A, Y, Z, W; the proxies leave the state X.
+    The baseline columns a coding uses, in the order of its features.
+
+    :param covariates: "standard" or "full"
+    """
+    if covariates not in CODINGS:
+        raise ValueError(f"unknown covariate coding {covariates!r}; allowed: {list(CODINGS)}")
+    return STANDARD_COVARIATES if covariates == "standard" else COVARIATES
+
+
+def proxy_candidates(table: Mapping[str, np.ndarray], covariates: str = "standard") -> tuple[str, ...]:
+    """
+    The covariates that may serve as proxies: those of the coding with no missing values, in its order.
+
+    :param table: the raw table
+    :param covariates: "standard" or "full"
+    """
+    return tuple(
+        name for name in coding_covariates(covariates) if name in table and not np.isin(np.asarray(table[name]), MISSING).any()
+    )
+
+
+def rhc_outcome(table: Mapping[str, np.ndarray], outcome: str = "t3d30") -> np.ndarray:
+    """
+    (n,) float32 outcome Y in days.
+
+    :param table: the raw table
+    :param outcome: "t3d30" (the file's column) or "last_contact_30" (min(lstctdte - sadmdte, 30))
+    """
+    if outcome not in OUTCOMES:
+        raise ValueError(f"unknown outcome {outcome!r}; allowed: {list(OUTCOMES)}")
+    if outcome == "t3d30":
+        return np.asarray(table[OUTCOME]).astype(np.float32)
+    dates = {}
+    for name in ("sadmdte", "lstctdte"):
+        if name not in table:
+            raise ValueError(f"outcome 'last_contact_30' needs the column {name!r}, which the table lacks")
+        values = np.asarray(table[name])
+        bad = values[[not _is_number(value) for value in values]]
+        if bad.size:
+            raise ValueError(f"outcome 'last_contact_30' needs numeric {name} dates, got {_examples(bad)}")
+        dates[name] = values.astype(np.float64)
+    return np.minimum(dates["lstctdte"] - dates["sadmdte"], 30.0).astype(np.float32)
+
+
+def encode_rhc(
+    table: Mapping[str, np.ndarray],
+    proxy_z: Sequence[str],
+    proxy_w: Sequence[str],
+    covariates: str = "standard",
+    outcome: str = "t3d30",
+) -> ProximalData:
+    """
+    Encode a validated table into X, A, Y, Z, W; the proxies leave the state X (see the module docstring for the
+    codings and outcomes).
 
     :param table: the raw table (:func:`read_rhc_csv` or :func:`make_synthetic_rhc`)
     :param proxy_z: action-inducing proxy columns (e.g. ``("pafi1", "paco21")``)
     :param proxy_w: outcome-inducing proxy columns (e.g. ``("ph1", "hema1")``)
+    :param covariates: "standard" (the 72-covariate coding of the standard analysis) or "full" (every baseline
+        column, one-hot, with missingness indicators)
+    :param outcome: "t3d30" or "last_contact_30"
     """
     validate_table(table)
+    names = coding_covariates(covariates)
+    y = rhc_outcome(table, outcome)
     if len(proxy_z) == 0 or len(proxy_w) == 0:
         raise ValueError(f"need at least one proxy of each kind, got Z = {list(proxy_z)} and W = {list(proxy_w)}")
     overlap = sorted(set(proxy_z) & set(proxy_w))
     if overlap:
         raise ValueError(f"a column cannot be both an action- and an outcome-inducing proxy: {overlap}")
-    allowed = proxy_candidates(table)
+    allowed = proxy_candidates(table, covariates)
     unknown = [name for name in (*proxy_z, *proxy_w) if name not in allowed]
     if unknown:
         raise ValueError(
-            f"proxy column(s) {unknown} are not complete baseline covariates (unknown, post-treatment or with "
-            f"missing values); allowed: {list(allowed)}"
+            f"proxy column(s) {unknown} are not complete baseline covariates of the {covariates!r} coding (unknown, "
+            f"post-treatment or with missing values); allowed: {list(allowed)}"
         )
-    z, z_names = _encode(table, proxy_z)
-    w, w_names = _encode(table, proxy_w)
-    x, x_names = _encode(table, [name for name in COVARIATES if name not in (*proxy_z, *proxy_w)])
+    encode = _encode_standard if covariates == "standard" else _encode_full
+    z, z_names = encode(table, proxy_z)
+    w, w_names = encode(table, proxy_w)
+    x, x_names = encode(table, [name for name in names if name not in (*proxy_z, *proxy_w)])
+    if covariates == "standard":
+        weight = np.asarray(table["wtkilo1"]).astype(np.float64)
+        x, x_names = np.concatenate([x, (weight == 0)[:, None].astype(np.float32)], axis=1), (*x_names, WEIGHT_MISSING)
     return ProximalData(
         x=x,
         action=np.array([TREATMENT_LEVELS[value] for value in table[TREATMENT]], dtype=np.float32),
-        outcome=np.asarray(table[OUTCOME]).astype(np.float32),
+        outcome=y,
         proxy_z=z,
         proxy_w=w,
         x_names=x_names,
@@ -264,15 +430,20 @@ def load_rhc(
     path: str | os.PathLike[str] = DEFAULT_RHC_PATH,
     proxy_z: Sequence[str] = ("pafi1", "paco21"),
     proxy_w: Sequence[str] = ("ph1", "hema1"),
+    covariates: str = "standard",
+    outcome: str = "t3d30",
 ) -> ProximalData:
     """
-    Read, validate and encode the RHC file (default proxies: the standard proximal analysis, REFERENCE.md).
+    Read, validate and encode the RHC file (default: the standard proximal analysis, REFERENCE.md: Z = pafi1,
+    paco21, W = ph1, hema1, the 68 remaining covariates of the standard coding).
 
     :param path: the csv file
     :param proxy_z: action-inducing proxy columns
     :param proxy_w: outcome-inducing proxy columns
+    :param covariates: "standard" or "full" (see the module docstring)
+    :param outcome: "t3d30" or "last_contact_30"
     """
-    return encode_rhc(read_rhc_csv(path), proxy_z, proxy_w)
+    return encode_rhc(read_rhc_csv(path), proxy_z, proxy_w, covariates, outcome)
 
 
 # ---------------------------------------------------------------------------------------------------------
