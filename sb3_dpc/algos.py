@@ -158,6 +158,7 @@ class SACDPC(SAC):
             kstep_eval_freq=self.kstep_eval_freq,
             seed=self.seed,
             rollout_strategy=self.rollout_strategy,
+            verbose=self.verbose,
         )
 
     def learn(

@@ -71,6 +71,13 @@ class ProxyReplayBuffer(ReplayBuffer):
         self.extras: dict[str, np.ndarray] = {}
         self.model_buffer: ReplayBuffer | None = None
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickled without the attached model buffer (``save_replay_buffer`` keeps real data only; the next
+        ``learn`` attaches a fresh model buffer)."""
+        state = self.__dict__.copy()
+        state["model_buffer"] = None
+        return state
+
     def _allocate(self, info: dict[str, Any]) -> None:
         keys = _INFO_KEYS + (("sim_state",) if self.store_sim_state else ())
         missing = [key for key in keys if key not in info]

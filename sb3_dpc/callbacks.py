@@ -5,6 +5,12 @@ Every ``model_train_freq`` env steps (after the warm-up): fit the world model on
 run a rollout round from real start states with the current policy into the model buffer, which the
 :class:`ProxyReplayBuffer` mixes into SAC's training batches. The host's rollout strategy (:mod:`sb3_dpc.rollouts`:
 MBPO by default, M2AC, MACURA) decides how far rows are propagated and which transitions are stored.
+
+Spaces under ``VecNormalize``: the replay buffer keeps raw observations and rewards (as SB3 does), so the world
+model is fitted, rolled out, terminated and compared with the oracle in the env's raw space, and the model buffer
+stores raw rows too; the policy acts on the normalised observation of every synthetic row
+(:class:`NormalizedObsPolicy`), and both buffers are normalised with the same running statistics when SAC samples a
+batch.
 """
 
 import time
@@ -14,20 +20,58 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_dpc.buffers import ProxyReplayBuffer
-from sb3_dpc.envs.termination import TerminationFn, never
+from sb3_dpc.envs.termination import TerminationFn
 from sb3_dpc.evaluation import kstep_error, oracle_truth
 from sb3_dpc.rollouts.base import RolloutStrategy
 from sb3_dpc.rollouts.mbpo import MBPORollout, check_schedule
 from sb3_dpc.world_models.base import WorldModel
 
 
+class NormalizedObsPolicy:
+    """
+    The agent's policy seen from raw observations: ``predict`` normalises them with the training env's
+    ``VecNormalize`` statistics first, as the real env does before the policy acts. Model rollouts step the world
+    model in raw space and ask this object for actions.
+
+    :param policy: the agent's policy
+    :param vec_normalize: the training env's ``VecNormalize`` (``None``: observations pass unchanged)
+    """
+
+    def __init__(self, policy: BasePolicy, vec_normalize: VecNormalize | None):
+        self.policy = policy
+        self.vec_normalize = vec_normalize
+        self.observation_space = policy.observation_space
+        self.action_space = policy.action_space
+
+    def predict(self, observation: np.ndarray, deterministic: bool = False) -> tuple[np.ndarray, None]:
+        """
+        Actions (env units) for raw observations.
+
+        :param observation: (n, ds) raw observations
+        :param deterministic: the policy's mean action instead of a sample
+        """
+        if self.vec_normalize is not None:
+            observation = self.vec_normalize.normalize_obs(observation)
+        action, _ = self.policy.predict(observation, deterministic=deterministic)
+        return action, None
+
+    def scale_action(self, action: np.ndarray) -> np.ndarray:
+        """Env units -> [-1, 1], as the policy's."""
+        return self.policy.scale_action(action)
+
+
 class DPCDynamicsCallback(BaseCallback):
     """
     Fit the world model on real data and fill the model buffer with rollouts (seed Algorithm 1, MBPO, M2AC, MACURA).
 
-    Logs ``model/*`` scalars with a dump at the fit's step (see the README for every key).
+    Logs ``model/*`` scalars with a dump at the fit's step (see the README for every key). A fit that is due while
+    the replay buffer holds fewer real transitions than the world model needs (``min_fit_transitions``, e.g. right
+    after continuing a run without its saved replay buffer) is skipped, with its rollout round: counted in
+    ``model/skipped_fits``, reported once per ``learn`` when ``verbose >= 1``, and tried again at the next step.
 
     :param world_model: the bridge or naive world model (fitted in place)
     :param model_train_freq: env steps between fits (MBPO: 250)
@@ -38,7 +82,8 @@ class DPCDynamicsCallback(BaseCallback):
     :param model_retain_epochs: epochs of rollouts the model buffer keeps (sized for the strategy's largest round)
     :param learning_starts: first env step at which the model is fitted (default: the agent's ``learning_starts``)
     :param fit_kwargs: passed to ``world_model.fit`` (e.g. ``max_epochs``)
-    :param termination_fn: vectorised termination of the task for the rollouts
+    :param termination_fn: vectorised termination of the task for the rollouts (default: the training env's
+        ``termination_fn`` attribute, as sb3_dpc's envs have; an env without one needs it given)
     :param oracle_env: an env with ``unwrapped.interventional_mean`` (same task and kwargs as the training env):
         then the k-step interventional error of the model on the current policy's actions is logged
     :param kstep_horizon: longest horizon of that error (logged at 1 and at this horizon)
@@ -60,7 +105,7 @@ class DPCDynamicsCallback(BaseCallback):
         model_retain_epochs: int = 1,
         learning_starts: int | None = None,
         fit_kwargs: dict[str, Any] | None = None,
-        termination_fn: TerminationFn = never,
+        termination_fn: TerminationFn | None = None,
         oracle_env: Any | None = None,
         kstep_horizon: int = 5,
         kstep_eval_freq: int = 10,
@@ -102,6 +147,7 @@ class DPCDynamicsCallback(BaseCallback):
         self.total_fit_seconds = 0.0
         self.total_rollout_seconds = 0.0
         self.total_rollout_transitions = 0
+        self.n_skipped_fits = 0
         self._last_fit_step: int | None = None
 
     def _init_callback(self) -> None:
@@ -112,6 +158,14 @@ class DPCDynamicsCallback(BaseCallback):
             )
         if self.learning_starts is None:
             self.learning_starts = int(self.model.learning_starts)
+        if self.termination_fn is None:
+            try:
+                self.termination_fn = self.training_env.get_attr("termination_fn")[0]
+            except AttributeError as error:
+                raise ValueError(
+                    "the training env has no `termination_fn` attribute: pass DPCDynamicsCallback(termination_fn=...), "
+                    "e.g. sb3_dpc.envs.termination.never for a task whose episodes only end by time-out"
+                ) from error
         rounds_per_epoch = max(self.epoch_length // self.model_train_freq, 1)
         round_size = self.rollout_strategy.max_stored_per_round(self.rollout_batch_size)
         self.model_buffer = self.rollout_strategy.make_model_buffer(
@@ -126,12 +180,31 @@ class DPCDynamicsCallback(BaseCallback):
     def _on_step(self) -> bool:
         return True
 
+    def rollout_policy(self) -> NormalizedObsPolicy:
+        """The agent's policy acting on raw observations (normalised first when the training env is a VecNormalize)."""
+        return NormalizedObsPolicy(self.model.policy, self.model.get_vec_normalize_env())
+
+    def _enough_data(self, buffer: ProxyReplayBuffer) -> bool:
+        n_real = buffer.size() * buffer.n_envs
+        needed = self.world_model.min_fit_transitions()
+        if n_real >= needed:
+            return True
+        if self.verbose >= 1 and self.n_skipped_fits == 0:
+            print(
+                f"DPCDynamicsCallback: world-model fit skipped at step {self.num_timesteps}: the replay buffer holds "
+                f"{n_real} real transitions, the model needs {needed}; trying again at the next step"
+            )
+        self.n_skipped_fits += 1
+        return False
+
     def _on_rollout_end(self) -> None:
         due = self._last_fit_step is None or self.num_timesteps - self._last_fit_step >= self.model_train_freq
         if self.num_timesteps < self.learning_starts or not due:
             return
-        self._last_fit_step = self.num_timesteps
         buffer: ProxyReplayBuffer = self.model.replay_buffer
+        if not self._enough_data(buffer):
+            return
+        self._last_fit_step = self.num_timesteps
         real = buffer.real_transitions()
         start = time.perf_counter()
         stats = self.world_model.fit(real, **self.fit_kwargs)
@@ -140,7 +213,7 @@ class DPCDynamicsCallback(BaseCallback):
         start = time.perf_counter()
         result = self.rollout_strategy.rollout(
             self.world_model,
-            self.model.policy,
+            self.rollout_policy(),
             real.obs,
             self.model_buffer,
             self.termination_fn,
@@ -164,6 +237,7 @@ class DPCDynamicsCallback(BaseCallback):
         self.logger.record("model/total_fit_seconds", self.total_fit_seconds)
         self.logger.record("model/total_rollout_seconds", self.total_rollout_seconds)
         self.logger.record("model/model_buffer_size", self.model_buffer.size() * self.model_buffer.n_envs)
+        self.logger.record("model/skipped_fits", self.n_skipped_fits)
         if self.oracle_env is not None and (self.n_fits - 1) % self.kstep_eval_freq == 0:
             for k, error in self.kstep_interventional_error(buffer).items():
                 self.logger.record(f"model/kstep_error_{k}", error)
@@ -180,8 +254,9 @@ class DPCDynamicsCallback(BaseCallback):
         states = buffer.real_next_sim_states()
         rows = self.rng.choice(len(next_obs), size=min(self.kstep_n_starts, len(next_obs)), replace=False)
         obs, actions = next_obs[rows], []
+        policy = self.rollout_policy()
         for _ in range(self.kstep_horizon):
-            action, _ = self.model.policy.predict(obs, deterministic=True)
+            action, _ = policy.predict(obs, deterministic=True)
             actions.append(action)
             obs, _ = self.world_model.predict(obs, action)
         truth = oracle_truth(

@@ -1,20 +1,29 @@
 """Reading rl-zoo-style YAML hyperparameters (keyed by env id, with a ``default:`` block) and validating them."""
 
 import inspect
+import numbers
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import yaml
 from stable_baselines3 import SAC
+from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_dpc.algos import ALGOS, SACDPC
 from sb3_dpc.rollouts import rollout_kwargs_names
+from sb3_dpc.world_models import BridgeWorldModel, NaiveWorldModel, WorldModel
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "zoo_configs"
 PRESETS: tuple[str, ...] = ("full", "cpu")
-# Keys of a config section that are not constructor arguments of the agent.
-RUN_KEYS: tuple[str, ...] = ("n_timesteps", "policy", "env_kwargs", "eval_freq", "eval_episodes")
+# Keys of a config section that are not constructor arguments of the agent (n_envs, normalize, frame_stack: the RL
+# Zoo's meanings: parallel training envs, VecNormalize (true or its kwargs), VecFrameStack's n_stack).
+RUN_KEYS: tuple[str, ...] = (
+    "n_timesteps", "policy", "env_kwargs", "eval_freq", "eval_episodes", "n_envs", "normalize", "frame_stack",
+)  # fmt: skip
+# Mapping-valued keys, and the callable whose arguments their keys must be.
+_MAPPING_KEYS = ("policy_kwargs", "replay_buffer_kwargs", "env_kwargs", "world_model_kwargs", "model_fit_kwargs")
 
 
 def config_path(algo: str, preset: str = "full") -> Path:
@@ -55,6 +64,7 @@ def load_hyperparams(path: str | os.PathLike[str], env_id: str, algo: str) -> di
         raise ValueError(f"{path} has no section for {env_id} and no 'default' section; sections: {sorted(content)}")
     params = {**(content.get("default") or {}), **(content.get(env_id) or {})}
     check_keys(params, algo, f"{path} [{env_id}]")
+    check_values(params, algo, f"{path} [{env_id}]")
     return params
 
 
@@ -77,4 +87,116 @@ def check_keys(params: dict[str, Any], algo: str, where: str) -> None:
     if unknown:
         raise ValueError(
             f"unknown rollout_kwargs {unknown} in {where} for {algo} (rollout strategy {strategy!r}); allowed: {allowed}"
+        )
+
+
+def _defaults(algo: str) -> dict[str, Any]:
+    """Constructor defaults of the agent class (SACDPC's own over SAC's)."""
+    classes = [SAC, ALGOS[algo].agent_class] if ALGOS[algo].agent_class is SACDPC else [SAC]
+    return {
+        name: parameter.default
+        for cls in classes
+        for name, parameter in inspect.signature(cls.__init__).parameters.items()
+        if parameter.default is not inspect.Parameter.empty
+    }
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def _argument_names(function: Callable[..., Any], skip: int) -> list[str]:
+    return list(inspect.signature(function).parameters)[skip:]
+
+
+def world_model_kwargs_names(algo: str) -> list[str]:
+    """Keys ``world_model_kwargs`` may have for a model-based algo (the world model's constructor arguments)."""
+    model_class = NaiveWorldModel if ALGOS[algo].world_model == "naive" else BridgeWorldModel
+    names = _argument_names(model_class.__init__, 1)
+    return [name for name in names if name not in ("obs_dim", "action_dim", "proxy_w_dim", "proxy_z_dim", "device", "seed")]
+
+
+def check_values(params: dict[str, Any], algo: str, where: str) -> None:
+    """
+    Raise a ValueError naming what is allowed if a value has the wrong type or range: counts are positive
+    integers, rates are numbers, mappings are mappings with known keys, ``normalize`` is a bool or VecNormalize's
+    kwargs, ``frame_stack`` a positive integer for the model-free ``sac`` only.
+
+    :param params: a config section or ``-params`` overrides (keys already checked by :func:`check_keys`)
+    :param algo: the ``--algo`` name
+    :param where: named in the error (the file and section, or the flag)
+    """
+
+    def fail(key: str, allowed: str) -> None:
+        raise ValueError(f"{key} in {where} must be {allowed}, got {params[key]!r}")
+
+    positive = ("n_timesteps", "eval_episodes", "n_envs", "buffer_size", "batch_size", "model_train_freq")
+    positive += ("rollout_batch_size", "epoch_length", "model_retain_epochs", "kstep_horizon", "kstep_eval_freq")
+    for key in positive:
+        if key in params and not (_is_int(params[key]) and params[key] >= 1):
+            fail(key, "an integer >= 1")
+    if "eval_freq" in params and not (
+        _is_int(params["eval_freq"]) and (params["eval_freq"] >= 1 or params["eval_freq"] == -1)
+    ):
+        fail("eval_freq", "an integer >= 1 (env steps between evaluations) or -1 (no evaluation)")
+    if "learning_starts" in params and not (_is_int(params["learning_starts"]) and params["learning_starts"] >= 0):
+        fail("learning_starts", "an integer >= 0")
+    if "gradient_steps" in params and not (_is_int(params["gradient_steps"]) and params["gradient_steps"] != 0):
+        fail("gradient_steps", "an integer >= 1, or -1 (as many as env steps)")
+    for key in ("gamma", "tau", "real_ratio"):
+        if key in params and not (_is_number(params[key]) and 0.0 <= params[key] <= 1.0):
+            fail(key, "a number in [0, 1]")
+    if "learning_rate" in params and not (_is_number(params["learning_rate"]) and params["learning_rate"] > 0):
+        fail("learning_rate", "a number > 0")
+    train_freq = params.get("train_freq")
+    if "train_freq" in params and not (
+        (_is_int(train_freq) and train_freq >= 1)
+        or (isinstance(train_freq, (list, tuple)) and len(train_freq) == 2 and _is_int(train_freq[0]))
+    ):
+        fail("train_freq", "an integer >= 1 or [n, 'step' | 'episode']")
+    if "policy" in params and not isinstance(params["policy"], str):
+        fail("policy", "a policy name such as MlpPolicy")
+    for key in _MAPPING_KEYS + ("rollout_kwargs",):
+        if params.get(key) is not None and not isinstance(params[key], dict):
+            fail(key, "a mapping {key: value, ...}")
+    _check_mapping_keys(params, algo, where)
+    _check_run_wrappers(params, algo, where, fail)
+    for key, default in _defaults(algo).items():
+        if key in params and key not in RUN_KEYS and isinstance(default, bool) and not isinstance(params[key], bool):
+            fail(key, "true or false")
+
+
+def _check_mapping_keys(params: dict[str, Any], algo: str, where: str) -> None:
+    allowed: dict[str, list[str]] = {}
+    if ALGOS[algo].world_model is not None:
+        allowed["world_model_kwargs"] = world_model_kwargs_names(algo)
+        allowed["model_fit_kwargs"] = _argument_names(WorldModel.fit, 2)
+    for key, names in allowed.items():
+        unknown = sorted(set(params.get(key) or {}) - set(names))
+        if unknown:
+            raise ValueError(f"unknown {key} {unknown} in {where} for {algo}; allowed: {names}")
+
+
+def _check_run_wrappers(params: dict[str, Any], algo: str, where: str, fail: Callable[[str, str], None]) -> None:
+    normalize = params.get("normalize")
+    vec_normalize_names = _argument_names(VecNormalize.__init__, 2)
+    if "normalize" in params and not isinstance(normalize, (bool, dict)):
+        fail("normalize", f"true, false or a mapping of VecNormalize kwargs {vec_normalize_names}")
+    if isinstance(normalize, dict):
+        unknown = sorted(set(normalize) - set(vec_normalize_names))
+        if unknown:
+            raise ValueError(f"unknown normalize kwargs {unknown} in {where}; allowed: {vec_normalize_names}")
+    frame_stack = params.get("frame_stack")
+    if frame_stack is None:
+        return
+    if not (_is_int(frame_stack) and frame_stack >= 1):
+        fail("frame_stack", "an integer >= 1 (frames stacked by VecFrameStack)")
+    if ALGOS[algo].world_model is not None:
+        raise ValueError(
+            f"frame_stack in {where} applies to the model-free algo only (sac): the world model of {algo} predicts the "
+            "env's own next observation"
         )

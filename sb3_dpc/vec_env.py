@@ -22,6 +22,15 @@ class ModelVecEnv(VecEnv):
     vectorised ``termination_fn`` fires (``terminated``) or after ``max_episode_steps`` (truncated, with
     ``info["TimeLimit.truncated"] = True``), and reset automatically, with ``info["terminal_observation"]`` as in
     SB3's VecEnvs. The actions given to ``step`` are in env units and act as interventions do(A = a).
+    Observations are in the world model's (raw env) space; for a policy trained under ``VecNormalize`` wrap this env
+    in a ``VecNormalize`` with the training statistics (``training=False``), as for the real env.
+
+    The VecEnv contract: the rows are one batch of a single world model, not separate envs, so
+    ``get_attr`` / ``set_attr`` read and write the attribute of this ``ModelVecEnv`` (for every index, or all indices
+    at once), ``env_is_wrapped`` is ``False``, ``seed`` reseeds the start draws and the model's sampling,
+    ``set_options`` accepts no options (episodes start from ``start_sampler`` states), ``render`` / ``get_images``
+    have nothing to draw (``render_mode`` is ``None``), and ``env_method`` raises ``NotImplementedError``: call the
+    world model (``env.world_model``) directly.
 
     :param world_model: a fitted world model
     :param observation_space: the real env's observation space
@@ -103,6 +112,22 @@ class ModelVecEnv(VecEnv):
     def close(self) -> None:
         return None
 
+    def set_options(self, options: list[dict] | dict | None = None) -> None:
+        """
+        Accepts no reset options: a synthetic episode starts from a ``start_sampler`` state.
+
+        :param options: ``None`` or empty
+        :raises ValueError: for any option
+        """
+        given = [options] if isinstance(options, dict) else list(options or [])
+        if any(given):
+            raise ValueError(
+                f"ModelVecEnv takes no reset options (its episodes start from start_sampler states), got {options!r}"
+            )
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        return [None] * self.num_envs
+
     def _indices(self, indices: VecEnvIndices) -> list[int]:
         if indices is None:
             return list(range(self.num_envs))
@@ -112,12 +137,19 @@ class ModelVecEnv(VecEnv):
         return [getattr(self, attr_name)] * len(self._indices(indices))
 
     def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        if sorted(set(self._indices(indices))) != list(range(self.num_envs)):
+            raise ValueError(
+                f"ModelVecEnv's rows share their attributes: set {attr_name!r} for all indices (indices=None), got {indices!r}"
+            )
         setattr(self, attr_name, value)
 
     def env_method(
         self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any
     ) -> list[Any]:
-        raise AttributeError(f"ModelVecEnv has no per-env methods (asked for {method_name!r})")
+        raise NotImplementedError(
+            f"ModelVecEnv's rows are one batch of a world model, not separate envs, so there is no per-env method "
+            f"{method_name!r}: call the world model (env.world_model) or this ModelVecEnv directly"
+        )
 
     def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
         return [False] * len(self._indices(indices))

@@ -242,7 +242,7 @@ def test_new_hosts_train_save_and_reload(algo: str, tmp_path) -> None:
         assert timing["rollout_transitions"] == 3 * (18 + 12 + 6)
     else:
         assert 0 < timing["rollout_transitions"] <= 3 * 3 * 50
-    events = EventAccumulator(str(next((tmp_path / "tb").iterdir()))).Reload()
+    events = EventAccumulator(str(tmp_path / "tb" / "ConfoundedLinear-v0" / f"{algo.upper()}_1")).Reload()
     tags = set(events.Tags()["scalars"])
     expected = {"model/kept_fraction", "model/mean_horizon", "model/uncertainty_q50", "model/kept_fraction_3"}
     expected |= {"model/reward_penalty"} if host == "m2ac" else {"model/uncertainty_threshold", "model/uncertainty_border"}
@@ -260,4 +260,4 @@ def test_new_hosts_train_save_and_reload(algo: str, tmp_path) -> None:
     actions = np.random.default_rng(1).uniform(-1, 1, (8, 2)).astype(np.float32)
     for a, b in zip(agent.world_model.predict(obs, actions), saved.predict(obs, actions), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
-    assert (folder / "model.zip").stat().st_size < 2_000_000
+    assert (folder / "ConfoundedLinear-v0.zip").stat().st_size < 2_000_000

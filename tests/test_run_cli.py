@@ -1,4 +1,6 @@
 import glob
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -27,14 +29,22 @@ TINY_MODEL_BASED = [
     "kstep_horizon:2",
 ]
 BASE_ALGOS = ["sac", "sac-mbpo", "sac-dpc", "sac-mbpo-oracle"]
+LINEAR = "ConfoundedLinear-v0"
 
 
-def _argv(env: str, algo: str, tmp_path, n: int = 300) -> list[str]:
-    params = TINY + ([] if ALGOS[algo].world_model is None else TINY_MODEL_BASED)
+def _argv(env: str, algo: str, tmp_path, n: int = 300, extra_params: tuple[str, ...] = ()) -> list[str]:
+    params = TINY + ([] if ALGOS[algo].world_model is None else TINY_MODEL_BASED) + list(extra_params)
     return [
         "--env", env, "--algo", algo, "-n", str(n), "-f", str(tmp_path / "logs"), "-tb", str(tmp_path / "tb"),
-        "--eval-freq", "150", "--eval-episodes", "1", "--no-progress", "--preset", "cpu", "-params", *params,
+        "--eval-freq", "150", "--eval-episodes", "1", "--no-progress", "--verbose", "0", "--preset", "cpu",
+        "-params", *params,
     ]  # fmt: skip
+
+
+def _cli(argv: list[str], cwd=None) -> subprocess.CompletedProcess:
+    """``python -m sb3_dpc.run`` in a subprocess, its output a pipe (not a terminal)."""
+    env = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
+    return subprocess.run([sys.executable, "-m", "sb3_dpc.run", *argv], capture_output=True, text=True, cwd=cwd, env=env)
 
 
 @pytest.mark.parametrize("env", ["Linear", "InvertedPendulum"])
@@ -43,16 +53,22 @@ def test_run_each_algo_end_to_end(env: str, algo: str, tmp_path) -> None:
     th.set_num_threads(1)
     assert run.main(_argv(env, algo, tmp_path)) == 0
     (folder,) = (tmp_path / "logs" / algo).iterdir()
-    for name in ("model.zip", "evaluations.npz", "config.yml", "command.txt", "timing.json"):
+    env_id = folder.name.rsplit("_", 1)[0]
+    # the RL Zoo's layout
+    for name in (f"{env_id}.zip", "best_model.zip", "evaluations.npz", "0.monitor.csv", "timing.json"):
         assert (folder / name).exists(), name
-    config = yaml.safe_load((folder / "config.yml").read_text())
-    assert config["algo"] == algo and config["n_timesteps"] == 300 and config["gradient_steps"] == 1
-    assert (folder / "command.txt").read_text().startswith("python -m sb3_dpc.run --env")
+    for name in ("args.yml", "config.yml", "command.txt"):
+        assert (folder / env_id / name).exists(), name
+    config = yaml.safe_load((folder / env_id / "config.yml").read_text())
+    assert config["n_timesteps"] == 300 and config["gradient_steps"] == 1 and config["n_envs"] == 1
+    args = yaml.safe_load((folder / env_id / "args.yml").read_text())
+    assert args["algo"] == algo and args["env"] == env_id and args["seed"] == 0
+    assert (folder / env_id / "command.txt").read_text().startswith("python -m sb3_dpc.run --env")
     evaluations = np.load(folder / "evaluations.npz")
     assert list(evaluations["timesteps"]) == [150, 300]
     agent, _ = run.load_run(folder, device="cpu")
     obs = np.zeros((4, agent.observation_space.shape[0]), dtype=np.float32)
-    reloaded, _ = run.load_run(folder, device="cpu")
+    reloaded, _ = run.load_run(folder / f"{env_id}.zip", device="cpu")
     np.testing.assert_array_equal(agent.predict(obs, deterministic=True)[0], reloaded.predict(obs, deterministic=True)[0])
     if ALGOS[algo].world_model is not None:
         assert isinstance(agent, SACDPC) and (folder / "world_model.pt").exists()
@@ -61,42 +77,131 @@ def test_run_each_algo_end_to_end(env: str, algo: str, tmp_path) -> None:
             agent.world_model.predict(obs, actions)[0], reloaded.world_model.predict(obs, actions)[0]
         )
         # the zip holds the world model; the model buffer and the replay buffer stay out of it
-        assert (folder / "model.zip").stat().st_size < 1_000_000
+        assert (folder / f"{env_id}.zip").stat().st_size < 1_000_000
     mean, std = run.evaluate_run(folder, n_episodes=1, seed=0, device="cpu")
     assert np.isfinite(mean)
+    assert list((tmp_path / "tb" / env_id).iterdir())[0].name == f"{algo.upper()}_1"
 
 
 def test_run_writes_model_scalars_to_tensorboard(tmp_path) -> None:
     th.set_num_threads(1)
     assert run.main(_argv("Linear", "sac-dpc", tmp_path)) == 0
-    (event_file,) = glob.glob(str(tmp_path / "tb" / "*" / "events.out.tfevents.*"))
+    (event_file,) = glob.glob(str(tmp_path / "tb" / LINEAR / "SAC-DPC_1" / "events.out.tfevents.*"))
     accumulator = EventAccumulator(event_file)
     accumulator.Reload()
     tags = set(accumulator.Tags()["scalars"])
-    expected = {"model/fit_loss", "model/holdout_loss", "model/fit_seconds", "model/rollout_horizon"}
+    expected = {"model/fit_loss", "model/holdout_loss", "model/fit_seconds", "model/rollout_horizon", "model/skipped_fits"}
     assert (
         expected | {"model/rollout_steps_per_second", "model/kstep_error_1", "model/kstep_error_2", "eval/mean_reward"} <= tags
     )
+    # SB3 keeps these off tensorboard (stdout only); the README's table lists only what reaches it
+    assert not tags & {"time/episodes", "time/time_elapsed", "time/total_timesteps", "train/n_updates"}
     fits = accumulator.Scalars("model/fit_seconds")
     assert [event.step for event in fits] == [100, 200, 300]  # dumped at the step of each fit
 
 
-def test_run_numbers_folders_and_rejects_bad_input(tmp_path, capsys) -> None:
+def test_run_numbers_folders_as_rl_zoo(tmp_path) -> None:
     assert run.next_run_folder(tmp_path, "sac", "ConfoundedHopper-v0").name == "ConfoundedHopper-v0_1"
     (tmp_path / "sac" / "ConfoundedHopper-v0_3").mkdir(parents=True)
+    (tmp_path / "sac" / "ConfoundedHopper-v0_3x").mkdir(parents=True)
     assert run.next_run_folder(tmp_path, "sac", "ConfoundedHopper-v0").name == "ConfoundedHopper-v0_4"
-    for argv, message in (
-        (["--env", "Hoper"], "Did you mean Hopper"),
-        (["--algo", "sac-dcp"], "Did you mean sac-dpc"),
-        (["-params", "gradient_steps"], "key:value"),
-        (["-params", "not_a_key:1"], "unknown hyperparameter"),
-        (["-conf", str(tmp_path / "missing.yml")], "cannot read"),
-    ):
+
+
+BAD_INPUT = [
+    (["--env", "Hoper"], "Did you mean Hopper"),
+    (["--env", "Hopper-v5"], "is not a sb3_dpc confounded env"),
+    (["--algo", "sac-dcp"], "Did you mean sac-dpc"),
+    (["-params", "gradient_steps"], "key:value"),
+    (["-params", "not_a_key:1"], "unknown hyperparameter"),
+    (["-params", "learning_rate:abc"], "learning_rate in -params must be a number > 0, got 'abc'"),
+    (["-params", "world_model_kwargs:{bogus: 1}"], "unknown world_model_kwargs ['bogus'] in -params for sac-dpc; allowed:"),
+    (["-params", "model_fit_kwargs:{bogus: 1}"], "allowed: ['max_epochs', 'max_gradient_steps']"),
+    (["-params", "policy_kwargs:{bogus: 1}"], "cannot build sac-dpc from these hyperparameters"),
+    (["-params", "batch_size:1.5"], "batch_size in -params must be an integer >= 1"),
+    (["-params", "n_envs:0"], "n_envs in -params must be an integer >= 1"),
+    (["-params", "normalize:abc"], "normalize in -params must be true, false or a mapping of VecNormalize kwargs"),
+    (["-params", "normalize:{bogus: 1}"], "unknown normalize kwargs ['bogus']"),
+    (["-params", "frame_stack:2"], "frame_stack in -params applies to the model-free algo only (sac)"),
+    (["--algo", "sac", "-params", "frame_stack:0"], "frame_stack in -params must be an integer >= 1"),
+    (["-n", "0"], "n_timesteps in the command line must be an integer >= 1, got 0"),
+    (["-n", "-100"], "n_timesteps in the command line must be an integer >= 1, got -100"),
+    (["--eval-episodes", "0"], "eval_episodes in the command line must be an integer >= 1, got 0"),
+    (["--eval-freq", "0"], "or -1 (no evaluation), got 0"),
+    (["--n-eval-envs", "0"], "--n-eval-envs must be >= 1"),
+    (["--save-freq", "0"], "--save-freq must be >= 1 (env steps between checkpoints) or -1"),
+    (["--log-interval", "0"], "--log-interval must be >= 1"),
+    (["--verbose", "3"], "invalid choice: 3 (choose from 0, 1, 2)"),
+    (["--vec-env", "ray"], "invalid choice: 'ray' (choose from 'dummy', 'subproc')"),
+    (["--threads", "0"], "--threads: must be an integer >= 1"),
+    (["-i", "missing_run"], "does not exist; give a run folder"),
+    (["-optimize", "--sampler", "grid"], "invalid choice: 'grid' (choose from 'tpe', 'random')"),
+    (["-optimize", "--n-trials", "0"], "--n-trials: must be an integer >= 1"),
+    (["-optimize", "--storage", "nodb://x", "-n", "10"], "cannot open the optuna study (--storage 'nodb://x')"),
+    (["--eval-only", "missing_run"], "does not exist"),
+]
+
+
+@pytest.mark.parametrize("argv, message", BAD_INPUT, ids=[" ".join(argv) for argv, _ in BAD_INPUT])
+def test_bad_input_is_one_line_with_status_2_and_no_run_folder(argv: list[str], message: str, tmp_path, capsys) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        run.main([*argv, "--env", "Linear", "-f", str(tmp_path / "logs"), "--no-progress"] if "--env" not in argv else
+                 [*argv, "-f", str(tmp_path / "logs"), "--no-progress"])  # fmt: skip
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and err.startswith("sb3_dpc.run: error: ")
+    assert message in err
+    assert not (tmp_path / "logs").exists()
+
+
+def test_bad_config_file(tmp_path, capsys) -> None:
+    cases = (("default: [unclosed", "not valid YAML"), ("default: {n_timesteps: 0}", "must be an integer >= 1"))
+    for content, message in cases:
+        bad = tmp_path / "bad.yml"
+        bad.write_text(content)
         with pytest.raises(SystemExit):
-            run.main([*argv, "-f", str(tmp_path / "logs"), "--no-progress"])
+            run.main(["-conf", str(bad), "--env", "Linear", "-f", str(tmp_path / "logs"), "--no-progress"])
         assert message in capsys.readouterr().err
-    bad = tmp_path / "bad.yml"
-    bad.write_text("default: [unclosed")
     with pytest.raises(SystemExit):
-        run.main(["-conf", str(bad), "-f", str(tmp_path / "logs"), "--no-progress"])
-    assert "not valid YAML" in capsys.readouterr().err
+        run.main(["-conf", str(tmp_path / "missing.yml"), "-f", str(tmp_path / "logs")])
+    assert "cannot read" in capsys.readouterr().err
+
+
+def test_failure_before_first_step_leaves_no_run_folder(tmp_path, monkeypatch) -> None:
+    th.set_num_threads(1)
+
+    def fail(*args, **kwargs):
+        raise ValueError("the first step failed")
+
+    monkeypatch.setattr(SACDPC, "learn", fail)
+    with pytest.raises(SystemExit):
+        run.main(_argv("Linear", "sac-dpc", tmp_path))
+    assert not (tmp_path / "logs").exists()
+    assert not list((tmp_path / "tb").glob("*/*"))
+    monkeypatch.undo()
+    assert run.main(_argv("Linear", "sac-dpc", tmp_path)) == 0  # the failed run took no run number
+    assert [p.name for p in (tmp_path / "logs" / "sac-dpc").iterdir()] == [f"{LINEAR}_1"]
+
+
+def test_cli_bad_input_through_subprocess(tmp_path) -> None:
+    result = _cli(["--env", "Linear", "-n", "0", "-f", str(tmp_path / "logs")])
+    assert result.returncode == 2 and result.stdout == ""
+    assert result.stderr.strip() == "sb3_dpc.run: error: n_timesteps in the command line must be an integer >= 1, got 0"
+    assert not (tmp_path / "logs").exists()
+
+
+def test_logs_off_a_terminal(tmp_path) -> None:
+    """Redirected output: SB3's log table (--verbose 1, the default), evaluations, and plain progress lines."""
+    argv = _argv("Linear", "sac-dpc", tmp_path, n=400)
+    argv[argv.index("--verbose") + 1] = "1"
+    argv.remove("--no-progress")
+    result = _cli([*argv, "--log-interval", "1"])
+    assert result.returncode == 0, result.stderr
+    out = result.stdout
+    assert "| rollout/" in out and "ep_rew_mean" in out  # the table of an episode end (200-step episodes)
+    assert "| model/" in out and "Eval num_timesteps=150" in out
+    progress = [line for line in out.splitlines() if line.startswith("progress: ")]
+    assert len(progress) >= 10 and progress[-1].startswith("progress: 400/400 steps (100%)")
+    quiet = _argv("Linear", "sac", tmp_path, n=200)
+    result = _cli(quiet)
+    assert result.returncode == 0 and "| train/" not in result.stdout and "progress:" not in result.stdout
+    assert result.stdout.splitlines()[-1].startswith("run written to")

@@ -286,6 +286,16 @@ class WorldModel(ABC):
 
     # ----------------------------------------------------------------------------------------------------
     # fitting
+    def _n_holdout(self, n: int) -> int:
+        return max(min(int(n * self.holdout_ratio), self.max_holdout), 2)
+
+    def min_fit_transitions(self) -> int:
+        """The fewest transitions :meth:`fit` accepts: at least 2 held out and 2 for training."""
+        n = 4
+        while n - self._n_holdout(n) < 2:
+            n += 1
+        return n
+
     def fit(self, data: Transitions, max_epochs: int | None = None, max_gradient_steps: int | None = None) -> dict[str, float]:
         """
         Fit (or keep fitting) the ensemble on ``data``.
@@ -302,10 +312,10 @@ class WorldModel(ABC):
         max_epochs = self.max_epochs if max_epochs is None else max_epochs
         max_gradient_steps = self.max_gradient_steps if max_gradient_steps is None else max_gradient_steps
         n = data.n_transitions
-        n_holdout = max(min(int(n * self.holdout_ratio), self.max_holdout), 2)
+        n_holdout = self._n_holdout(n)
         n_train = n - n_holdout
-        if n_train < 2:
-            raise ValueError(f"need at least 4 transitions to fit (2 held out, 2 for training), got {n}")
+        if n < (minimum := self.min_fit_transitions()):
+            raise ValueError(f"need at least {minimum} transitions to fit (2 held out, 2 for training), got {n}")
         permutation = th.randperm(n, generator=self._generator).numpy()
         train, holdout = self._prepare_fit(data, permutation[n_holdout:], permutation[:n_holdout])
         batch_size = min(self.batch_size, n_train)
