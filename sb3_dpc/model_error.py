@@ -6,7 +6,8 @@ The k-step interventional model-error benchmark (DESIGN.md §5; seed Tables 1, 4
 
 For each task, structure and seed: collect real data with a uniform random behaviour policy through the hidden
 reflex, fit each model on the first n steps, and compare its open-loop interventional rollout with the env
-oracle from held-out start states. ``naive`` is the MBPO ensemble on the confounded data, ``dpc`` the bridge
+oracle from held-out start states. ``naive`` is the MBPO ensemble on the confounded data, ``adjusted`` the same
+learner on (s, a, w) with w integrated over p(w | s) (backdoor adjustment treating W as U), ``dpc`` the bridge
 model, ``oracle`` the MBPO ensemble on data collected with kappa = 0 (the floor). The base tasks' termination is
 switched off (``terminate_when_unhealthy=False``) so that every horizon has a truth.
 """
@@ -34,7 +35,7 @@ from sb3_dpc.evaluation import PROTOCOLS, interventional_truth, kstep_error
 from sb3_dpc.utils import atomic_write_json, atomic_write_text, parse_key_values
 from sb3_dpc.world_models import make_world_model
 
-MODELS: tuple[str, ...] = ("naive", "dpc", "oracle")
+MODELS: tuple[str, ...] = ("naive", "adjusted", "dpc", "oracle")
 _HAS_HEALTH_TERMINATION = ("Hopper", "Walker2d", "Ant")
 
 
@@ -66,7 +67,8 @@ def run_benchmark(
     """
     Run the benchmark grid; returns one row per (task, confounding, model, n_steps, horizon, seed).
 
-    :param model_kwargs: constructor kwargs per model name ("naive", "dpc"; "oracle" uses "naive"'s)
+    :param model_kwargs: constructor kwargs per model name ("naive", "dpc", "adjusted"; "oracle" uses "naive"'s,
+        "adjusted" "naive"'s updated by its own)
     :param protocol: "monte_carlo" or "mean" (:func:`sb3_dpc.evaluation.kstep_error`)
     :param n_rollouts: sampled model rollouts per start under "monte_carlo"
     """
@@ -99,13 +101,14 @@ def run_benchmark(
                     obs_dim, action_dim = env.observation_space.shape[0], env.action_space.shape[0]
                     proxy_dim = data["confounded"].transitions.proxy_w.shape[1]
                     for model_name in models:
-                        kind = "dpc" if model_name == "dpc" else "naive"
+                        kind = "naive" if model_name == "oracle" else model_name
+                        kwargs = model_kwargs.get(kind, {})
+                        if kind == "adjusted":
+                            kwargs = {**model_kwargs.get("naive", {}), **kwargs}
                         source = data["unconfounded" if model_name == "oracle" else "confounded"].transitions
                         for n in n_steps:
                             bar.set_postfix_str(f"{task} {structure} seed={seed} {model_name} n={n}")
-                            model = make_world_model(
-                                kind, obs_dim, action_dim, proxy_dim, seed=seed, **model_kwargs.get(kind, {})
-                            )
+                            model = make_world_model(kind, obs_dim, action_dim, proxy_dim, seed=seed, **kwargs)
                             start = time.perf_counter()
                             stats = model.fit(source.index(slice(0, n)))
                             fit_seconds = time.perf_counter() - start
@@ -219,7 +222,12 @@ def markdown_report(
             ]
             lines.append(f"| perfect model (floor) | {n} ({h}) | " + " | ".join(text) + " |")
         if {"naive", "dpc"} <= set(models):
-            lines += ["", "DPC / naive error ratio / share of the removable bias removed, (naive − dpc) / (naive − oracle):"]
+            lines += [
+                "",
+                "DPC / naive error ratio / share of the removable bias removed, (naive − dpc) / (naive − oracle)"
+                + (" (DPC / adjusted in brackets)" if "adjusted" in models else "")
+                + ":",
+            ]
             lines.append("")
             lines += ["| env steps (horizon) | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
             for n, h in _cells(n_steps, horizons, grid):
@@ -233,7 +241,9 @@ def markdown_report(
                     removed = ""
                     if oracle and naive["mse_mean"] > oracle["mse_mean"]:
                         removed = f" / {(naive['mse_mean'] - dpc['mse_mean']) / (naive['mse_mean'] - oracle['mse_mean']):.2f}"
-                    text.append(f"{ratio:.2f}{removed}")
+                    adjusted = index.get((t, structure, "adjusted", n, h))
+                    versus = f" ({dpc['mse_mean'] / adjusted['mse_mean']:.2f})" if adjusted else ""
+                    text.append(f"{ratio:.2f}{removed}{versus}")
                 lines.append(f"| {n} ({h}) | " + " | ".join(text) + " |")
         lines.append("")
     return "\n".join(lines)
@@ -250,6 +260,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--env-kwargs", nargs="*", default=[], help="env kwargs as key:value")
     parser.add_argument("--naive-kwargs", nargs="*", default=[], help="NaiveWorldModel kwargs as key:value (naive, oracle)")
     parser.add_argument("--dpc-kwargs", nargs="*", default=[], help="BridgeWorldModel kwargs as key:value")
+    parser.add_argument(
+        "--adjusted-kwargs", nargs="*", default=[], help="AdjustedWorldModel kwargs beyond --naive-kwargs, as key:value"
+    )
     parser.add_argument("--model-kwargs", nargs="*", default=[], help="kwargs for every model, as key:value")
     parser.add_argument("--n-starts", type=int, default=100, help="held-out start states")
     parser.add_argument("--mc-samples", type=int, default=50, help="oracle Monte-Carlo copies per start (M)")
@@ -280,6 +293,7 @@ def main(argv: list[str] | None = None) -> int:
         model_kwargs = {
             "naive": {**common, **parse_key_values(args.naive_kwargs, "--naive-kwargs")},
             "dpc": {**common, **parse_key_values(args.dpc_kwargs, "--dpc-kwargs")},
+            "adjusted": parse_key_values(args.adjusted_kwargs, "--adjusted-kwargs"),
         }
         env_kwargs = parse_key_values(args.env_kwargs, "--env-kwargs")
         for task in args.task:

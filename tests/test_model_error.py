@@ -99,20 +99,21 @@ def test_model_error_cli_writes_rows_and_table(tmp_path) -> None:
     out_json, out_md = tmp_path / "out.json", tmp_path / "out.md"
     argv = [
         "--task", "Linear", "--n-steps", "300", "600", "--horizons", "1", "3", "--seeds", "1",
-        "--models", "naive", "dpc", "oracle", "--model-kwargs", "ensemble_size:2", "n_elites:1", "hidden_sizes:[16,16]",
+        "--models", "naive", "adjusted", "dpc", "oracle", "--model-kwargs", "ensemble_size:2", "n_elites:1", "hidden_sizes:[16,16]",
         "weight_decays:[0,0,0]", "max_epochs:3", "--n-starts", "10", "--mc-samples", "5", "--eval-steps", "300",
         "--json", str(out_json), "--markdown", str(out_md), "--no-progress", "--threads", "1",
     ]  # fmt: skip
     assert model_error.main(argv) == 0
     rows = json.loads(out_json.read_text())
     plain = [r for r in rows if not r.get("aggregate")]
-    assert len(plain) == 3 * 2 * 2
+    assert len(plain) == 4 * 2 * 2
     assert set(plain[0]) >= {"task", "confounding", "model", "n_steps", "horizon", "seed", "mse", "fit_seconds"}
-    assert {r["model"] for r in rows} == {"naive", "dpc", "oracle"}
+    assert {r["model"] for r in rows} == {"naive", "adjusted", "dpc", "oracle"}
     assert all(np.isfinite(r["mse"]) and r["mse"] >= 0 for r in plain)
     table = out_md.read_text()
     assert table.startswith("Command: `python -m sb3_dpc.model_error") and "| naive | 300 (1) |" in table
-    assert "| perfect model (floor) | 300 (1) |" in table
+    assert "| perfect model (floor) | 300 (1) |" in table and "| adjusted | 300 (1) |" in table
+    assert "(DPC / adjusted in brackets)" in table
     assert all(r["protocol"] == "monte_carlo" and r["truth_floor"] > 0 and r["mse_standardised"] >= 0 for r in plain)
 
 

@@ -6,6 +6,7 @@ import pytest
 import torch as th
 
 from sb3_dpc.world_models import (
+    AdjustedWorldModel,
     BridgeWorldModel,
     EnsembleLinear,
     EnsembleMLP,
@@ -30,6 +31,7 @@ def one_torch_thread() -> Iterator[None]:
 # B of s' = 0.9 s + B a + c ΣU 1 + noise
 B_MATRIX = np.array([[0.5, -0.3], [0.2, 0.4], [-0.4, 0.1]])
 # small ensembles: each fit of the learning tests takes a few seconds on one CPU core
+PROXY_NOISE_TEST = 0.5
 SMALL = {"ensemble_size": 3, "n_elites": 2, "hidden_sizes": (64, 64), "weight_decays": (2.5e-5, 5e-5, 1e-4), "seed": 0}
 TINY = {"ensemble_size": 3, "n_elites": 2, "hidden_sizes": (16,), "weight_decays": (1e-5, 1e-5), "seed": 0}
 
@@ -41,17 +43,19 @@ def confounded_linear_data(
     state_confounding: float = 1.0,
     reward_confounding: float = 0.5,
     injective_w: bool = False,
+    proxy_noise: float = 0.05,
 ) -> Transitions:
     """
     The seed's `paper` proxy structure on a linear-Gaussian system: U ~ N(0, I_2) hidden, Z = tanh(U) + noise,
-    W = tanh(U) + 0.2 U^2 + noise (or the injective tanh(U) + 0.2 U), applied a = clip(a0 + κ(0.5 Z + 0.5 U)).
+    W = tanh(U) + 0.2 U^2 + noise (or the injective tanh(U) + 0.2 U), applied a = clip(a0 + κ(0.5 Z + 0.5 U)); the
+    proxies' noise has std ``proxy_noise``.
     """
     rng = np.random.default_rng(seed)
     obs = rng.standard_normal((n, 3))
     confounder = rng.standard_normal((n, 2))
-    proxy_z = np.tanh(confounder) + 0.05 * rng.standard_normal((n, 2))
+    proxy_z = np.tanh(confounder) + proxy_noise * rng.standard_normal((n, 2))
     outcome_proxy = 0.2 * confounder if injective_w else 0.2 * confounder**2
-    proxy_w = np.tanh(confounder) + outcome_proxy + 0.05 * rng.standard_normal((n, 2))
+    proxy_w = np.tanh(confounder) + outcome_proxy + proxy_noise * rng.standard_normal((n, 2))
     agent_action = rng.uniform(-1.0, 1.0, (n, 2))
     action = np.clip(agent_action + kappa * (0.5 * proxy_z + 0.5 * confounder), -1.0, 1.0)
     shift = confounder.sum(1, keepdims=True)
@@ -239,6 +243,47 @@ def test_interventional_prediction_integrates_w_given_s_only(
     assert float(((conditional_obs - naive.predict(obs, action)[0]) ** 2).mean()) < 0.2
 
 
+def test_adjusted_integrates_w_given_s_only(
+    confounded_fits: tuple[Transitions, NaiveWorldModel, BridgeWorldModel],
+) -> None:
+    """The backdoor-adjusted model averages E[s'|s,a,w] over p(w | s); over w drawn given (s, a) it would give the
+    confounded answer back."""
+    data, naive, _ = confounded_fits
+    adjusted = AdjustedWorldModel(3, 2, 2, max_epochs=200, n_proxy_samples=64, **SMALL)
+    adjusted.fit(data)
+    obs, action = query_points()
+    train_sa = np.concatenate([data.obs, data.action], axis=1)
+    mean, std = train_sa.mean(0), train_sa.std(0)
+    queries = (np.concatenate([obs, action], axis=1) - mean) / std
+    neighbours = np.argsort(((queries[:, None] - (train_sa - mean) / std) ** 2).sum(-1), axis=1)[:, :25]
+    next_obs, _ = adjusted.conditional_prediction(
+        np.repeat(obs, 25, axis=0), np.repeat(action, 25, axis=0), data.proxy_w[neighbours].reshape(-1, 2)
+    )
+    conditional_obs = next_obs.reshape(len(obs), 25, 3).mean(1)
+    conditional_error = interventional_errors(conditional_obs, np.zeros(len(obs)), obs, action)[0]
+    adjusted_error = interventional_errors(*adjusted.predict(obs, action), obs, action)[0]
+    naive_error = interventional_errors(*naive.predict(obs, action), obs, action)[0]
+    # W = tanh U + 0.2 U^2 + N(0, 0.05^2) is nearly a function of U: the adjustment removes most of the bias
+    assert adjusted_error < 0.5 * naive_error
+    assert conditional_error > 3.0 * adjusted_error
+    assert float(((conditional_obs - naive.predict(obs, action)[0]) ** 2).mean()) < 0.2
+
+
+def test_bridge_beats_adjustment_when_the_proxies_are_noisy() -> None:
+    """With noisy proxies, conditioning on W no longer blocks U (adjustment stays biased); the bridge still
+    identifies the interventional mean."""
+    data = confounded_linear_data(6000, kappa=1.0, proxy_noise=PROXY_NOISE_TEST)
+    adjusted = AdjustedWorldModel(3, 2, 2, max_epochs=200, n_proxy_samples=64, **SMALL)
+    adjusted.fit(data)
+    bridge = BridgeWorldModel(3, 2, 2, 2, max_epochs=150, n_proxy_samples=64, **SMALL)
+    bridge.fit(data)
+    obs, action = query_points()
+    adjusted_error = interventional_errors(*adjusted.predict(obs, action), obs, action)[0]
+    bridge_error = interventional_errors(*bridge.predict(obs, action), obs, action)[0]
+    # measured (proxy noise 0.5 on Z and W): adjusted ≈ 0.33, bridge ≈ 0.17 (naive ≈ 0.64 at noise 0.05)
+    assert bridge_error < 0.7 * adjusted_error
+
+
 def test_proxy_samplers_draw_from_the_right_rows() -> None:
     obs = th.arange(100, dtype=th.float32)[:, None]
     proxy_w = obs * 10.0
@@ -259,7 +304,7 @@ def test_proxy_samplers_draw_from_the_right_rows() -> None:
 
 # ---------------------------------------------------------------------------------------------------------------
 # interface
-@pytest.mark.parametrize("name", ["naive", "dpc"])
+@pytest.mark.parametrize("name", ["naive", "dpc", "adjusted"])
 def test_prediction_shapes_and_dtypes(name: str, tiny_data: Transitions) -> None:
     model = tiny_model(name)
     model.fit(tiny_data)
@@ -316,7 +361,10 @@ def test_bridge_rejects_data_without_its_proxies(tiny_data: Transitions) -> None
         tiny_model("bridge").fit(tiny_data._replace(proxy_z=tiny_data.proxy_z[:, :1]))
 
 
-@pytest.mark.parametrize(("name", "kwargs"), [("naive", {}), ("dpc", {}), ("dpc", {"proxy_sampler": "knn", "statistic": "V"})])
+@pytest.mark.parametrize(
+    ("name", "kwargs"),
+    [("naive", {}), ("dpc", {}), ("dpc", {"proxy_sampler": "knn", "statistic": "V"}), ("adjusted", {"proxy_sampler": "knn"})],
+)
 def test_save_load_round_trip(name: str, kwargs: dict[str, object], tiny_data: Transitions, tmp_path: Path) -> None:
     model = tiny_model(name, **kwargs)
     model.fit(tiny_data)
@@ -346,7 +394,7 @@ def test_load_checks_the_saved_class(tiny_data: Transitions, tmp_path: Path) -> 
         BridgeWorldModel.load(tmp_path / "naive.pt")
 
 
-@pytest.mark.parametrize("name", ["naive", "dpc"])
+@pytest.mark.parametrize("name", ["naive", "dpc", "adjusted"])
 def test_seeded_fits_are_reproducible(name: str, tiny_data: Transitions) -> None:
     obs, action = query_points(20)
     first, second, other = tiny_model(name), tiny_model(name), tiny_model(name, seed=1)
