@@ -163,7 +163,7 @@ ATE_FIELDS: tuple[str, ...] = (
 
 def ate_rows(results: Results) -> list[dict[str, Any]]:
     """
-    JSON rows of :data:`ATE_FIELDS`: the full-sample ATE, its bootstrap SE and 95 % normal interval, and for ols /
+    JSON rows of :data:`ATE_FIELDS`: the full-sample ATE, its robust bootstrap SE and 95 % percentile interval, and for ols /
     p2sls the sandwich SE with its interval and the classical SE (None for the others).
     """
     rows = []
@@ -269,8 +269,9 @@ def markdown_report(
         f"the first proxy set); outcome Y = `{outcome}`. Reference: the factual mean of Y (the clinicians' policy), "
         f"{reference:.3f} days. Each estimator is fitted on all rows (point estimates) and on {n_runs} bootstrap "
         "resamples of the patients (the same resamples for every estimator); log-MSE = log((V_clinicians - "
-        "reference)^2) per resample; intervals are 95 % normal bootstrap intervals (point ± 1.96 bootstrap SE), for "
-        "ols and p2sls also the sandwich (HC0) interval.",
+        "reference)^2) per resample; intervals are 95 % bootstrap percentile intervals, the bootstrap SE is the robust "
+        "one (interquartile range / 1.349: the just-identified p2sls has no finite moments, and a few resamples land "
+        "far out), for ols and p2sls also the sandwich (HC0) SE and interval ± 1.96 SE.",
         "",
         "| proxies | Z (action-inducing) | W (outcome-inducing) |",
         "|---|---|---|",

@@ -279,8 +279,11 @@ def test_ols_is_the_closed_form_regression() -> None:
     root = np.sqrt(counts)
     weighted = np.linalg.lstsq(design * root[:, None], y * root, rcond=None)[0]
     assert least_squares(y[rows], a[rows], np.column_stack([x, z, w])[rows]).effect.ate == pytest.approx(weighted[1])
-    with pytest.raises(ValueError, match="rank 7 < 8 columns"):
-        least_squares(y, a, np.column_stack([x, z, z[:, 0] + z[:, 1]]))
+    # a spanned column (a one-hot group's last level, a constant) is dropped, in order; A cannot be
+    spanned = least_squares(y, a, np.column_stack([x, z, z[:, 0] + z[:, 1], w]))
+    assert spanned.effect.ate == pytest.approx(coefficients[1]) and spanned.keep.tolist() == [True] * 5 + [False, True, True]
+    with pytest.raises(ValueError, match="the treatment A is constant"):
+        least_squares(y, np.ones(len(y)), x)
 
 
 def test_p2sls_is_two_stage_least_squares_with_the_iv_sandwich() -> None:
@@ -348,8 +351,10 @@ def test_bootstrap_is_seeded_and_shared() -> None:
     ols = replicate_values("ols", data, POLICIES, n_runs=3, seed=4)
     for run, values in enumerate(ols.runs):
         assert values == make_estimator("ols").estimate(data.index(bootstrap_rows(500, 4 + 1 + run)), POLICIES)
+    ates = [v["always"] - v["never"] for v in ols.runs]
     _, se, low, high = ols.interval(lambda v: v["always"] - v["never"])
-    assert se == pytest.approx(np.std([v["always"] - v["never"] for v in ols.runs], ddof=1))
+    assert se == pytest.approx(np.subtract(*np.percentile(ates, [75, 25])) / 1.34898)
+    assert (low, high) == pytest.approx(tuple(np.percentile(ates, [2.5, 97.5])))
     assert ols.effect is not None and ols.effect.ate == pytest.approx(ols.point["always"] - ols.point["never"])
 
 
@@ -431,7 +436,7 @@ def test_cli_end_to_end(synthetic_csv: Path, tmp_path: Path) -> None:
     assert {row["proxies"] for row in payload} == {2, 8} and {row["run"] for row in value_rows} == {0, 1}
     assert {row["policy"] for row in value_rows} == {"always", "never", "clinicians"}
     for row in ate_rows:
-        assert row["ci_low"] < row["ate"] < row["ci_high"] and row["se"] > 0
+        assert row["ci_low"] < row["ci_high"] and row["se"] > 0
         analytic = [row[key] for key in ("sandwich_se", "sandwich_low", "sandwich_high", "classical_se")]
         if row["estimator"] in ("ols", "p2sls"):
             assert row["sandwich_low"] < row["ate"] < row["sandwich_high"] and row["sandwich_se"] > 0

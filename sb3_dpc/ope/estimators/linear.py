@@ -13,10 +13,11 @@ Standard errors: the heteroskedasticity-robust sandwich (HC0) (DᵀD)⁻¹ (Σ e
 of the linear outcome bridge, Stefanski & Boos 2002), and the classical s² (DᵀD)⁻¹, s² = eᵀe / (n − k), that ``lm``
 and ``ivreg`` print. 95 % intervals are effect ± 1.96 sandwich SE.
 
-Columns that are constant in the sample (e.g. a rare dummy absent from a resample) are dropped before the fit (the
-intercept spans them); a design that is still rank deficient is an error. As policy-value estimators, both plug the
-fitted linear model (OLS: E[Y | a, x, z, w]; p2sls: the outcome bridge h(a, w, x)) into V = mean_i sum_a pi(a | i)
-m(i, a), so V(always) - V(never) is the coefficient of A.
+Columns that the columns before them span are dropped before the fit, in order (intercept, A, X, then Z or W): a
+constant column (e.g. a rare dummy absent from a resample), the last level of a one-hot group (the ``"full"``
+coding). A constant A, or a 2SLS design whose second stage is rank deficient, is an error. As policy-value
+estimators, both plug the fitted linear model (OLS: E[Y | a, x, z, w]; p2sls: the outcome bridge h(a, w, x)) into
+V = mean_i sum_a pi(a | i) m(i, a), so V(always) - V(never) is the coefficient of A.
 """
 
 from collections.abc import Mapping
@@ -69,8 +70,40 @@ class LinearFit(NamedTuple):
     effect: LinearEffect
 
 
-def _non_constant(matrix: np.ndarray) -> np.ndarray:
-    return matrix.std(axis=0) > 1e-12 * np.maximum(np.abs(matrix).max(axis=0), 1.0)
+def _independent_columns(matrix: np.ndarray, kept: np.ndarray | None = None, tolerance: float = 1e-9) -> np.ndarray:
+    """
+    Mask of the columns of ``matrix`` not spanned by the ``kept`` columns and the columns of ``matrix`` before them
+    (Gram-Schmidt on the Gram matrix, in order).
+
+    :param matrix: (n, d) candidate columns
+    :param kept: (n, k) columns already in the design (e.g. the intercept and A)
+    :param tolerance: a column whose squared residual norm is below ``tolerance`` x its squared norm is spanned
+    """
+    basis = np.zeros((matrix.shape[0], 0)) if kept is None else kept
+    full = np.column_stack([basis, matrix])
+    gram = full.T @ full
+    chosen = list(range(basis.shape[1]))
+    keep = np.zeros(matrix.shape[1], dtype=bool)
+    for j in range(matrix.shape[1]):
+        column = basis.shape[1] + j
+        norm = gram[column, column]
+        if chosen:
+            inner = gram[np.ix_(chosen, [column])]
+            residual = norm - float((inner.T @ np.linalg.lstsq(gram[np.ix_(chosen, chosen)], inner, rcond=None)[0])[0, 0])
+        else:
+            residual = norm
+        if norm > 0 and residual > tolerance * norm:
+            keep[j] = True
+            chosen.append(column)
+    return keep
+
+
+def _base(action: np.ndarray) -> np.ndarray:
+    """(n, 2) intercept and A; A must vary."""
+    a = np.asarray(action, np.float64)
+    if a.std() == 0:
+        raise ValueError("the treatment A is constant in the sample: no effect to estimate")
+    return np.column_stack([np.ones(len(a)), a])
 
 
 def _check_rank(design: np.ndarray, what: str) -> None:
@@ -99,11 +132,12 @@ def least_squares(outcome: np.ndarray, action: np.ndarray, covariates: np.ndarra
 
     :param outcome: (n,) Y
     :param action: (n,) A
-    :param covariates: (n, d) further regressors (constant columns are dropped)
+    :param covariates: (n, d) further regressors (spanned columns are dropped)
     """
     y, covariates = np.asarray(outcome, np.float64), np.asarray(covariates, np.float64)
-    keep = _non_constant(covariates)
-    design = np.column_stack([np.ones(len(y)), np.asarray(action, np.float64), covariates[:, keep]])
+    base = _base(action)
+    keep = _independent_columns(covariates, base)
+    design = np.column_stack([base, covariates[:, keep]])
     _check_rank(design, "OLS")
     coefficients = np.linalg.solve(design.T @ design, design.T @ y)
     hc0, classical = _sandwich(design, y - design @ coefficients, design.shape[1])
@@ -126,15 +160,17 @@ def two_stage_least_squares(
     """
     y = np.asarray(outcome, np.float64)
     w, z, x = (np.asarray(block, np.float64) for block in (endogenous, instruments, exogenous))
-    keep_w, keep_z, keep_x = _non_constant(w), _non_constant(z), _non_constant(x)
+    base = _base(action)
+    keep_x = _independent_columns(x, base)
+    exogenous_design = np.column_stack([base, x[:, keep_x]])
+    keep_w, keep_z = _independent_columns(w, exogenous_design), _independent_columns(z, exogenous_design)
     if keep_z.sum() < keep_w.sum():
         raise ValueError(
             f"p2sls needs at least as many action-inducing proxy columns as outcome-inducing ones, got "
             f"{int(keep_z.sum())} Z and {int(keep_w.sum())} W columns"
         )
-    ones, a = np.ones(len(y)), np.asarray(action, np.float64)
-    regressors = np.column_stack([ones, a, w[:, keep_w], x[:, keep_x]])
-    instrument_matrix = np.column_stack([ones, a, z[:, keep_z], x[:, keep_x]])
+    regressors = np.column_stack([base, w[:, keep_w], x[:, keep_x]])
+    instrument_matrix = np.column_stack([base, z[:, keep_z], x[:, keep_x]])
     _check_rank(instrument_matrix, "2SLS instrument")
     # first stage: the projection of every regressor on the instruments (A, 1 and X project onto themselves)
     projected = instrument_matrix @ np.linalg.lstsq(instrument_matrix, regressors, rcond=None)[0]

@@ -5,13 +5,15 @@ Resample r draws n patients with replacement (``bootstrap_rows(n, seed + 1 + r)`
 the same resamples, with model seed ``seed + 1 + r``, and the point estimate on all rows with model seed ``seed``.
 Repeated rows are the multinomial weights of the bootstrap: the closed forms see them as weighted least squares,
 the kernel losses of the MMR estimators drop the pairs of copies of one patient (:mod:`moments`), the bridge world
-model of DPC takes them as they are (:mod:`dpc`). The interval of a statistic is the normal bootstrap interval
-point ± z · (standard deviation over the resamples), steadier than percentiles at a few dozen resamples.
+model of DPC takes them as they are (:mod:`dpc`). The interval of a statistic is the percentile interval of its
+resample values, and its bootstrap standard error the robust one, interquartile range / 1.349 (the standard deviation
+for normal draws): the just-identified p2sls, like any just-identified IV estimator, has no finite moments, and on
+RHC a few resamples with a weak first stage land 10-15 days out, which a standard deviation turns into a useless
+interval.
 """
 
 import time
 from collections.abc import Callable, Mapping
-from statistics import NormalDist
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -20,6 +22,9 @@ from sb3_dpc.ope.data import ProximalData
 from sb3_dpc.ope.estimators.linear import LinearEffect, OLSEstimator, P2SLSEstimator
 from sb3_dpc.ope.estimators.registry import make_estimator
 from sb3_dpc.ope.policies import Policy
+
+#: interquartile range of a normal distribution in standard deviations
+IQR_PER_SD = 1.3489795003921634
 
 
 class ReplicatedValues(NamedTuple):
@@ -41,8 +46,8 @@ class ReplicatedValues(NamedTuple):
         self, statistic: Callable[[Mapping[str, float]], float], confidence: float = 0.95
     ) -> tuple[float, float, float, float]:
         """
-        (point, se, low, high): a statistic of the full-sample values, its bootstrap standard error (over the
-        resamples, ddof = 1) and the normal interval point ± z se.
+        (point, se, low, high): a statistic of the full-sample values, its robust bootstrap standard error
+        (interquartile range of the resample values / 1.349) and the bootstrap percentile interval.
 
         :param statistic: e.g. ``lambda v: v["always"] - v["never"]`` for the ATE
         :param confidence: coverage of the interval
@@ -50,10 +55,9 @@ class ReplicatedValues(NamedTuple):
         if not 0.0 < confidence < 1.0:
             raise ValueError(f"confidence must be in (0, 1), got {confidence}")
         values = np.array([statistic(run) for run in self.runs])
-        point = statistic(self.point)
-        se = float(values.std(ddof=1))
-        z = NormalDist().inv_cdf(0.5 + confidence / 2)
-        return point, se, point - z * se, point + z * se
+        tail = 100.0 * (1.0 - confidence) / 2.0
+        low, q25, q75, high = np.percentile(values, [tail, 25.0, 75.0, 100.0 - tail])
+        return statistic(self.point), float(q75 - q25) / IQR_PER_SD, float(low), float(high)
 
 
 def bootstrap_rows(n_rows: int, seed: int) -> np.ndarray:
