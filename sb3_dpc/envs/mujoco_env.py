@@ -147,15 +147,16 @@ class ConfoundedMujocoEnv(gym.Env):
     def _transition(self, base: Any, applied_action: np.ndarray, draw: ConfounderDraw) -> tuple[np.ndarray, float, bool]:
         """Steps ``base`` with the executed action, then displaces its state (DESIGN.md §2 steps 4-6)."""
         _, reward, _, _, _ = base.step(applied_action.astype(self.action_space.dtype))
-        shift = self.confounding.state_shift(draw)
-        if shift != 0.0:
+        process = self.confounding
+        if process.state_confounding > 0 and process.structure != "none":
             data = base.data
             if self.state_effect == "actuated_velocity":
-                data.qvel[self._actuated_dofs] += self._actuated_scale * self.confounding.action_aligned_shift(draw)
+                data.qvel[self._actuated_dofs] += self._actuated_scale * process.action_aligned_shift(draw)
             else:
+                shift = process.state_shift(draw)
                 data.qvel[:] += shift
-            if self.state_effect == "all":
-                data.qpos[self._observed_qpos_start :] += shift
+                if self.state_effect == "all":
+                    data.qpos[self._observed_qpos_start :] += shift
             # Recompute what the observation and the termination read (contacts, site positions, forces).
             mujoco.mj_forward(base.model, data)
             mujoco.mj_rnePostConstraint(base.model, data)
