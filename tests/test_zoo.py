@@ -1,0 +1,189 @@
+"""The RL Zoo side: continuing runs, rl_zoo3's loaders and plots on our runs, enjoy, -optimize, the zoo's config keys."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import optuna
+import pytest
+import torch as th
+import yaml
+from rl_zoo3.utils import ALGOS as ZOO_ALGOS
+from rl_zoo3.utils import EnvironmentName, get_model_path, get_saved_hyperparams
+from stable_baselines3.common.monitor import load_results
+
+import sb3_dpc  # noqa: F401
+from sb3_dpc import run
+from test_run_cli import LINEAR, TINY, TINY_MODEL_BASED, _argv
+
+ENV = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin", "MPLBACKEND": "Agg"}
+
+
+def _module(module: str, argv: list[str], cwd=None, **env: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", module, *argv], capture_output=True, text=True, cwd=cwd, env={**ENV, **env})
+
+
+@pytest.fixture(scope="module")
+def dpc_run(tmp_path_factory):
+    """A finished sac-dpc run on the analytic env, saved with its replay buffer."""
+    th.set_num_threads(1)
+    tmp_path = tmp_path_factory.mktemp("dpc")
+    assert run.main([*_argv("Linear", "sac-dpc", tmp_path), "--save-replay-buffer"]) == 0
+    return tmp_path / "logs" / "sac-dpc" / f"{LINEAR}_1"
+
+
+def _continue(folder, tmp_path, *extra: str) -> subprocess.CompletedProcess:
+    argv = ["-i", str(folder), "-n", "200", "-f", str(tmp_path / "logs"), "--eval-freq", "100", "--eval-episodes", "1",
+            "--no-progress", *extra]  # fmt: skip
+    return _module("sb3_dpc.run", argv)
+
+
+def test_continue_training_with_the_saved_replay_buffer(dpc_run, tmp_path) -> None:
+    assert (dpc_run / "replay_buffer.pkl").exists()
+    result = _continue(dpc_run, tmp_path, "-params", "gradient_steps:2")
+    assert result.returncode == 0, result.stderr
+    (folder,) = (tmp_path / "logs" / "sac-dpc").iterdir()
+    assert list(np.load(folder / "evaluations.npz")["timesteps"]) == [400, 500]  # the step count goes on from 300
+    timing = json.loads((folder / "timing.json").read_text())
+    assert timing["n_timesteps"] == 200 and timing["skipped_fits"] == 0 and timing["model_fits"] == 2
+    assert yaml.safe_load((folder / LINEAR / "config.yml").read_text())["gradient_steps"] == 2
+    assert yaml.safe_load((folder / LINEAR / "args.yml").read_text())["trained_agent"].endswith(f"{LINEAR}.zip")
+    agent, _ = run.load_run(folder, device="cpu")
+    assert agent.num_timesteps == 500 and agent.gradient_steps == 2
+
+
+def test_continue_training_without_a_replay_buffer_skips_fits_until_there_is_data(dpc_run, tmp_path) -> None:
+    source = tmp_path / "source" / "sac-dpc" / f"{LINEAR}_1"
+    shutil.copytree(dpc_run, source)
+    (source / "replay_buffer.pkl").unlink()
+    result = _continue(source / f"{LINEAR}.zip", tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "the replay buffer starts empty" in result.stdout and "world-model fit skipped at step 301" in result.stdout
+    (folder,) = (tmp_path / "logs" / "sac-dpc").iterdir()
+    timing = json.loads((folder / "timing.json").read_text())
+    assert timing["skipped_fits"] == 3 and timing["model_fits"] == 2  # 1, 2, 3 rows are too few; fits at 304 and 404
+
+
+def test_continue_training_rejects_what_cannot_change(dpc_run, tmp_path) -> None:
+    for extra, message in (
+        (["--algo", "sac"], "--algo sac does not match the trained agent's sac-dpc"),
+        (["-params", "policy_kwargs:{net_arch: [8]}"], "cannot change a continued run (-i); allowed:"),
+        (["--env-kwargs", "state_dim:4"], "-conf and --env-kwargs cannot change a continued run"),
+    ):
+        result = _continue(dpc_run, tmp_path, *extra)
+        assert result.returncode == 2 and message in result.stderr and len(result.stderr.splitlines()) == 1
+    assert not (tmp_path / "logs").exists()
+
+
+def test_truncated_agent_zip_is_one_line(dpc_run, tmp_path) -> None:
+    import zipfile
+
+    broken = tmp_path / "sac-dpc" / f"{LINEAR}_1"
+    shutil.copytree(dpc_run, broken)
+    with zipfile.ZipFile(dpc_run / f"{LINEAR}.zip") as source, zipfile.ZipFile(broken / f"{LINEAR}.zip", "w") as target:
+        for item in source.infolist():
+            data = source.read(item.filename)
+            target.writestr(item, data[: len(data) // 2] if item.filename == "policy.pth" else data)
+    for module, argv in (("sb3_dpc.run", ["--eval-only", str(broken)]), ("sb3_dpc.enjoy", ["--run", str(broken)])):
+        result = _module(module, argv)
+        assert result.returncode == 2 and len(result.stderr.splitlines()) == 1, result.stderr
+        assert "cannot read the agent" in result.stderr and "failed reading zip archive" in result.stderr
+
+
+def test_rl_zoo3_loaders_and_plots_read_a_sac_run(tmp_path) -> None:
+    th.set_num_threads(1)
+    # two episodes per evaluation: all_plots averages the last evaluation's episodes (one run of one episode fails there)
+    assert run.main([*_argv("Linear", "sac", tmp_path, n=600), "--eval-episodes", "2"]) == 0
+    logs = tmp_path / "logs"
+    _, model_path, log_path = get_model_path(0, str(logs), "sac", EnvironmentName(LINEAR))
+    assert model_path == str(logs / "sac" / f"{LINEAR}_1" / f"{LINEAR}.zip")
+    hyperparams, stats_path = get_saved_hyperparams(f"{log_path}/{LINEAR}")
+    assert hyperparams["n_timesteps"] == 600 and hyperparams["normalize"] is False and stats_path is not None
+    agent = ZOO_ALGOS["sac"].load(model_path, device="cpu")
+    assert agent.num_timesteps == 600
+    monitor = load_results(log_path)  # what rl_zoo3's plot_train reads
+    assert list(monitor["l"]) == [200, 200, 200]
+    result = _module("rl_zoo3.plots.all_plots", ["-a", "sac", "-e", LINEAR, "-f", str(logs), "--no-display", "-o",
+                                                 str(tmp_path / "plot")])  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    (row,) = [line for line in result.stdout.splitlines() if line.startswith(f"|{LINEAR}|")]
+    last = np.load(log_path + "/evaluations.npz")["results"][-1]
+    assert f"{np.mean(last):.0f} +/- " in row and (tmp_path / "plot.pkl").exists()  # the results table of our run
+    result = _module("rl_zoo3.plots.plot_train", ["-a", "sac", "-e", LINEAR, "-f", str(logs), "-w", "1"])
+    assert result.returncode == 0, result.stderr
+
+
+def test_enjoy_reports_episodes_and_the_deployed_return(dpc_run) -> None:
+    logs = dpc_run.parent.parent
+    result = _module("sb3_dpc.enjoy", ["--algo", "sac-dpc", "--env", "Linear", "-f", str(logs), "--n-episodes", "2"])
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.splitlines()
+    assert lines[-3].startswith("episode 1: return ") and lines[-2].startswith("episode 2: return ")
+    returns = [float(line.split("return ")[1].split(",")[0]) for line in lines[-3:-1]]
+    assert lines[-1].startswith("deployed return ") and lines[-1].endswith(" over 2 episodes")
+    assert float(lines[-1].split()[2]) == pytest.approx(np.mean(returns), abs=0.011)
+    best = _module("sb3_dpc.enjoy", ["--run", str(dpc_run), "--load-best", "--n-episodes", "1"])
+    assert best.returncode == 0 and "best_model.zip (sac-dpc)" in best.stdout
+    for argv, message in (
+        (["--algo", "sac-dpc", "--env", "Linear", "-f", str(logs), "--exp-id", "7"], "no agent found"),
+        (["--run", str(dpc_run), "--video", str(dpc_run / "videos")], "ConfoundedLinear-v0 cannot render 'rgb_array'"),
+        (["--algo", "sac-dpc"], "give --run RUN_OR_ZIP, or --algo and --env"),
+    ):
+        result = _module("sb3_dpc.enjoy", argv)
+        assert result.returncode == 2 and message in result.stderr and len(result.stderr.splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_enjoy_records_a_video_where_the_machine_renders(tmp_path) -> None:
+    th.set_num_threads(1)
+    assert run.main(_argv("InvertedPendulum", "sac", tmp_path, n=200)) == 0
+    folder = tmp_path / "logs" / "sac" / "ConfoundedInvertedPendulum-v0_1"
+    argv = ["--run", str(folder), "--video", str(tmp_path / "videos"), "--video-length", "20", "--n-episodes", "1"]
+    headless = _module("sb3_dpc.enjoy", argv, MUJOCO_GL="glfw")
+    assert headless.returncode == 2 and "cannot render ConfoundedInvertedPendulum-v0 on this machine" in headless.stderr
+    result = _module("sb3_dpc.enjoy", argv, MUJOCO_GL="egl")
+    if result.returncode == 2:  # no EGL either: the same clear message
+        assert "cannot render" in result.stderr
+    else:
+        assert result.returncode == 0, result.stderr
+        assert list((tmp_path / "videos").glob("*.mp4"))
+
+
+def test_optimize_shares_one_study_and_writes_the_best_yaml(tmp_path) -> None:
+    storage = f"sqlite:///{tmp_path / 'study.db'}"
+    params = [*TINY, *TINY_MODEL_BASED]
+    argv = ["--env", "Linear", "--algo", "sac-dpc", "-optimize", "--n-trials", "2", "--sampler", "random", "--pruner",
+            "none", "--storage", storage, "--study-name", "linear", "-n", "150", "--eval-episodes", "1",
+            "--n-evaluations", "1", "-f", str(tmp_path / "logs"), "--preset", "cpu", "--verbose", "0", "-params", *params]  # fmt: skip
+    result = _module("sb3_dpc.run", argv)
+    assert result.returncode == 0, result.stderr
+    (report,) = (tmp_path / "logs" / "sac-dpc").glob(f"report_{LINEAR}_2-trials-150-random-none_*.yml")
+    section = yaml.safe_load(report.read_text())[LINEAR]
+    assert {"learning_rate", "gamma", "batch_size", "model_train_freq", "rollout_batch_size", "real_ratio"} <= set(section)
+    assert section["rollout_schedule"][:3] == [0, 1, 1] and 1 <= section["rollout_schedule"][3] <= 15
+    assert {"ensemble_size", "n_elites", "n_proxy_samples", "hidden_sizes"} <= set(section["world_model_kwargs"])
+    second = _module("sb3_dpc.run", [*argv[: argv.index("--n-trials") + 1], "1", *argv[argv.index("--n-trials") + 2 :]])
+    assert second.returncode == 0, second.stderr
+    study = optuna.load_study(study_name="linear", storage=storage)
+    assert len(study.trials) == 3  # the second worker joined the first one's study
+    assert f"best of 3 trials of study 'linear': trial {study.best_trial.number}" in max(
+        (tmp_path / "logs" / "sac-dpc").glob("report_*_1-trials-*.yml")
+    ).read_text()
+
+
+def test_n_envs_and_normalize_keys(tmp_path) -> None:
+    th.set_num_threads(1)
+    argv = _argv("Linear", "sac-mbpo", tmp_path, n=400, extra_params=("n_envs:2", "normalize:{norm_reward: false}"))
+    assert run.main([*argv, "--n-eval-envs", "2"]) == 0
+    folder = tmp_path / "logs" / "sac-mbpo" / f"{LINEAR}_1"
+    assert (folder / "0.monitor.csv").exists() and (folder / "1.monitor.csv").exists()
+    assert (folder / LINEAR / "vecnormalize.pkl").exists()
+    assert list(np.load(folder / "evaluations.npz")["timesteps"]) == [150, 300]  # eval_freq in env steps, as the zoo
+    agent, config = run.load_run(folder, device="cpu")
+    assert agent.num_timesteps == 400 and config["n_envs"] == 2 and config["normalize"] == {"norm_reward": False}
+    hyperparams, _ = get_saved_hyperparams(str(folder / LINEAR))
+    assert hyperparams["normalize_kwargs"] == {"norm_reward": False}  # how rl_zoo3 reads it back
+    mean, _ = run.evaluate_run(folder, n_episodes=1, seed=0, device="cpu")
+    assert np.isfinite(mean)
