@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -5,6 +7,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import VecNormalize
 
 import sb3_dpc  # noqa: F401
 from sb3_dpc.algos import SACDPC
@@ -163,3 +166,90 @@ def test_sacdpc_end_to_end_on_linear(world_model: str, tmp_path) -> None:
     for a, b in zip(agent.world_model.predict(obs, actions), loaded.world_model.predict(obs, actions), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
     assert path.stat().st_size < 2_000_000
+
+
+def test_model_vec_env_vecenv_contract() -> None:
+    env = _model_env(num_envs=3, horizon=2)
+    env.set_options(None)
+    env.set_options({})
+    with pytest.raises(ValueError, match="takes no reset options"):
+        env.set_options({"low": 0.0})
+    with pytest.raises(NotImplementedError, match="call the world model"):
+        env.env_method("reset")
+    env.set_attr("max_episode_steps", 5)
+    assert env.get_attr("max_episode_steps", indices=[0, 2]) == [5, 5]
+    with pytest.raises(ValueError, match="for all indices"):
+        env.set_attr("max_episode_steps", 1, indices=[0])
+    assert env.get_images() == [None] * 3 and env.render() is None
+    env.seed(3)
+    first = env.reset()
+    env.seed(3)
+    np.testing.assert_array_equal(env.reset(), first)
+
+
+def test_readme_dpc_callback_with_plain_sac_runs(capsys) -> None:
+    """The README's standalone DPCDynamicsCallback + SAC example, executed as written."""
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    marker = "<!-- example: DPCDynamicsCallback with plain SAC"
+    block = readme[readme.index(marker) :].split("```python\n", 1)[1].split("```", 1)[0]
+    th.set_num_threads(1)
+    exec(compile(block, "README.md", "exec"), {})
+    n_fits, model_rows = map(int, capsys.readouterr().out.split()[:2])
+    assert n_fits == 4 and model_rows > 0  # fits at 250, 500, 750, 1000 (learning_starts 200)
+
+
+def _recording_policy(agent: SACDPC, vec_normalize) -> list:
+    calls: list = []
+    original = agent.policy.predict
+
+    def predict(observation, state=None, episode_start=None, deterministic=False):
+        calls.append((np.array(observation), vec_normalize.obs_rms.mean.copy(), vec_normalize.obs_rms.var.copy()))
+        return original(observation, state, episode_start, deterministic)
+
+    agent.policy.predict = predict
+    return calls
+
+
+def test_normalize_world_model_raw_and_policy_normalised() -> None:
+    """Under VecNormalize the world model and the model buffer work in raw space and the policy sees normalised rows."""
+    th.set_num_threads(1)
+    env = VecNormalize(make_vec_env(LINEAR_ENV_ID, n_envs=1, seed=0), norm_reward=False)
+    kwargs = {**TINY_AGENT, "rollout_schedule": [0, 1, 1, 1]}  # horizon 1: every rollout row is a real start state
+    agent = SACDPC("MlpPolicy", env, world_model="naive", seed=0, device="cpu", **kwargs)
+    calls = _recording_policy(agent, env)
+    agent.learn(300)
+    buffer = agent.replay_buffer
+    raw = buffer.observations[: buffer.pos, 0]
+    assert not np.allclose(raw, env.normalize_obs(raw), atol=1e-2)  # the normalisation is not the identity here
+    rollout_calls = [call for call in calls if len(call[0]) == kwargs["rollout_batch_size"]]
+    assert len(rollout_calls) == 3  # one per fit
+    for observation, mean, var in rollout_calls:
+        unnormalised = observation * np.sqrt(var + env.epsilon) + mean
+        distance = np.abs(unnormalised[:, None, :] - raw[None, :, :]).max(axis=2).min(axis=1)
+        assert distance.max() < 1e-4  # the policy saw the normalised version of real raw start states
+    model_buffer = buffer.model_buffer
+    stored = model_buffer.observations[: model_buffer.size(), 0]
+    assert np.abs(stored[:, None, :] - raw[None, :, :]).max(axis=2).min(axis=1).max() < 1e-6  # stored raw
+    batch = model_buffer.sample(16, env)
+    assert np.abs(batch.observations.numpy()).max() <= env.clip_obs  # normalised when SAC samples
+
+
+@pytest.mark.parametrize("with_buffer", [True, False])
+def test_load_and_continue_learning(with_buffer: bool, tmp_path) -> None:
+    th.set_num_threads(1)
+    env = make_vec_env(LINEAR_ENV_ID, n_envs=1, seed=0)
+    agent = SACDPC("MlpPolicy", env, world_model="naive", seed=0, device="cpu", **TINY_AGENT)
+    agent.learn(200)
+    agent.save(tmp_path / "agent.zip")
+    agent.save_replay_buffer(tmp_path / "buffer.pkl")
+    loaded = SACDPC.load(tmp_path / "agent.zip", env=env, device="cpu")
+    if with_buffer:
+        loaded.load_replay_buffer(tmp_path / "buffer.pkl")
+        assert loaded.replay_buffer.size() == 200 and loaded.replay_buffer.model_buffer is None
+    loaded.learn(150, reset_num_timesteps=False)
+    callback = loaded.dynamics_callback
+    assert loaded.num_timesteps == 350
+    if with_buffer:
+        assert callback.n_skipped_fits == 0 and callback.n_fits == 2  # at 201 (due at once) and 301
+    else:
+        assert callback.n_skipped_fits == 3 and callback.n_fits == 2  # 1-3 rows are too few; fits at 204 and 304

@@ -13,10 +13,10 @@ import yaml
 from rl_zoo3.utils import ALGOS as ZOO_ALGOS
 from rl_zoo3.utils import EnvironmentName, get_model_path, get_saved_hyperparams
 from stable_baselines3.common.monitor import load_results
+from test_run_cli import LINEAR, TINY, TINY_MODEL_BASED, _argv
 
 import sb3_dpc  # noqa: F401
 from sb3_dpc import run
-from test_run_cli import LINEAR, TINY, TINY_MODEL_BASED, _argv
 
 ENV = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin", "MPLBACKEND": "Agg"}
 
@@ -156,7 +156,8 @@ def test_optimize_shares_one_study_and_writes_the_best_yaml(tmp_path) -> None:
     params = [*TINY, *TINY_MODEL_BASED]
     argv = ["--env", "Linear", "--algo", "sac-dpc", "-optimize", "--n-trials", "2", "--sampler", "random", "--pruner",
             "none", "--storage", storage, "--study-name", "linear", "-n", "150", "--eval-episodes", "1",
-            "--n-evaluations", "1", "-f", str(tmp_path / "logs"), "--preset", "cpu", "--verbose", "0", "-params", *params]  # fmt: skip
+            "--n-evaluations", "1", "-f", str(tmp_path / "logs"), "--preset", "cpu", "--verbose", "0",
+            "-params", *params]  # fmt: skip
     result = _module("sb3_dpc.run", argv)
     assert result.returncode == 0, result.stderr
     (report,) = (tmp_path / "logs" / "sac-dpc").glob(f"report_{LINEAR}_2-trials-150-random-none_*.yml")
