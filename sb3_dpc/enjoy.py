@@ -20,6 +20,7 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from rl_zoo3.utils import EnvironmentName, get_model_path
+from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import VecEnv, VecVideoRecorder
 
@@ -114,7 +115,7 @@ def _video_env(env: VecEnv, run: RunFolder, args: argparse.Namespace) -> VecEnv:
                             name_prefix=prefix)  # fmt: skip
 
 
-def _record(env: VecEnv, agent: object, args: argparse.Namespace) -> None:
+def _record(env: VecEnv, agent: BaseAlgorithm, args: argparse.Namespace) -> None:
     obs = env.reset()
     for _ in range(args.video_length):
         action, _ = agent.predict(obs, deterministic=not args.stochastic)

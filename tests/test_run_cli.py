@@ -138,6 +138,7 @@ BAD_INPUT = [
     (["-optimize", "--n-trials", "0"], "--n-trials: must be an integer >= 1"),
     (["-optimize", "--storage", "nodb://x", "-n", "10"], "cannot open the optuna study (--storage 'nodb://x')"),
     (["--eval-only", "missing_run"], "does not exist"),
+    (["--eval-only", "missing_run", "--eval-episodes", "0"], "the number of episodes must be >= 1, got 0"),
 ]
 
 
@@ -201,7 +202,11 @@ def test_logs_off_a_terminal(tmp_path) -> None:
     assert "| model/" in out and "Eval num_timesteps=150" in out
     progress = [line for line in out.splitlines() if line.startswith("progress: ")]
     assert len(progress) >= 10 and progress[-1].startswith("progress: 400/400 steps (100%)")
-    quiet = _argv("Linear", "sac", tmp_path, n=200)
-    result = _cli(quiet)
-    assert result.returncode == 0 and "| train/" not in result.stdout and "progress:" not in result.stdout
-    assert result.stdout.splitlines()[-1].startswith("run written to")
+
+
+def test_verbose_0_and_no_progress_are_quiet(tmp_path, capsys) -> None:
+    th.set_num_threads(1)
+    assert run.main(_argv("Linear", "sac", tmp_path, n=200)) == 0
+    out = capsys.readouterr().out
+    assert "| train/" not in out and "progress:" not in out and "Eval num_timesteps" not in out
+    assert out.splitlines()[-1].startswith("run written to")

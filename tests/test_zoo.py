@@ -5,18 +5,21 @@ import shutil
 import subprocess
 import sys
 
+import matplotlib
 import numpy as np
 import optuna
 import pytest
 import torch as th
 import yaml
+from matplotlib import pyplot as plt
+from rl_zoo3.plots.plot_train import plot_train
 from rl_zoo3.utils import ALGOS as ZOO_ALGOS
 from rl_zoo3.utils import EnvironmentName, get_model_path, get_saved_hyperparams
 from stable_baselines3.common.monitor import load_results
 from test_run_cli import LINEAR, TINY, TINY_MODEL_BASED, _argv
 
 import sb3_dpc  # noqa: F401
-from sb3_dpc import run
+from sb3_dpc import enjoy, run
 
 ENV = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin", "MPLBACKEND": "Agg"}
 
@@ -66,18 +69,20 @@ def test_continue_training_without_a_replay_buffer_skips_fits_until_there_is_dat
     assert timing["skipped_fits"] == 3 and timing["model_fits"] == 2  # 1, 2, 3 rows are too few; fits at 304 and 404
 
 
-def test_continue_training_rejects_what_cannot_change(dpc_run, tmp_path) -> None:
+def test_continue_training_rejects_what_cannot_change(dpc_run, tmp_path, capsys) -> None:
     for extra, message in (
         (["--algo", "sac"], "--algo sac does not match the trained agent's sac-dpc"),
         (["-params", "policy_kwargs:{net_arch: [8]}"], "cannot change a continued run (-i); allowed:"),
         (["--env-kwargs", "state_dim:4"], "-conf and --env-kwargs cannot change a continued run"),
     ):
-        result = _continue(dpc_run, tmp_path, *extra)
-        assert result.returncode == 2 and message in result.stderr and len(result.stderr.splitlines()) == 1
+        with pytest.raises(SystemExit) as exit_info:
+            run.main(["-i", str(dpc_run), "-n", "100", "-f", str(tmp_path / "logs"), "--no-progress", *extra])
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and message in err and len(err.splitlines()) == 1
     assert not (tmp_path / "logs").exists()
 
 
-def test_truncated_agent_zip_is_one_line(dpc_run, tmp_path) -> None:
+def test_truncated_agent_zip_is_one_line(dpc_run, tmp_path, capsys) -> None:
     import zipfile
 
     broken = tmp_path / "sac-dpc" / f"{LINEAR}_1"
@@ -86,13 +91,15 @@ def test_truncated_agent_zip_is_one_line(dpc_run, tmp_path) -> None:
         for item in source.infolist():
             data = source.read(item.filename)
             target.writestr(item, data[: len(data) // 2] if item.filename == "policy.pth" else data)
-    for module, argv in (("sb3_dpc.run", ["--eval-only", str(broken)]), ("sb3_dpc.enjoy", ["--run", str(broken)])):
-        result = _module(module, argv)
-        assert result.returncode == 2 and len(result.stderr.splitlines()) == 1, result.stderr
-        assert "cannot read the agent" in result.stderr and "failed reading zip archive" in result.stderr
+    for main, argv in ((run.main, ["--eval-only", str(broken)]), (enjoy.main, ["--run", str(broken)])):
+        with pytest.raises(SystemExit) as exit_info:
+            main(argv)
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and len(err.splitlines()) == 1, err
+        assert "cannot read the agent" in err and "failed reading zip archive" in err
 
 
-def test_rl_zoo3_loaders_and_plots_read_a_sac_run(tmp_path) -> None:
+def test_rl_zoo3_loaders_and_plots_read_a_sac_run(tmp_path, monkeypatch) -> None:
     th.set_num_threads(1)
     # two episodes per evaluation: all_plots averages the last evaluation's episodes (one run of one episode fails there)
     assert run.main([*_argv("Linear", "sac", tmp_path, n=600), "--eval-episodes", "2"]) == 0
@@ -111,11 +118,15 @@ def test_rl_zoo3_loaders_and_plots_read_a_sac_run(tmp_path) -> None:
     (row,) = [line for line in result.stdout.splitlines() if line.startswith(f"|{LINEAR}|")]
     last = np.load(log_path + "/evaluations.npz")["results"][-1]
     assert f"{np.mean(last):.0f} +/- " in row and (tmp_path / "plot.pkl").exists()  # the results table of our run
-    result = _module("rl_zoo3.plots.plot_train", ["-a", "sac", "-e", LINEAR, "-f", str(logs), "-w", "1"])
-    assert result.returncode == 0, result.stderr
+    matplotlib.use("Agg")
+    monkeypatch.setattr(sys, "argv", ["plot_train", "-a", "sac", "-e", LINEAR, "-f", str(logs), "-w", "1"])
+    plot_train()
+    (axes,) = plt.gcf().axes
+    np.testing.assert_array_equal(axes.lines[0].get_ydata(), monitor["r"])  # the monitor file's episode returns
+    plt.close("all")
 
 
-def test_enjoy_reports_episodes_and_the_deployed_return(dpc_run) -> None:
+def test_enjoy_reports_episodes_and_the_deployed_return(dpc_run, capsys) -> None:
     logs = dpc_run.parent.parent
     result = _module("sb3_dpc.enjoy", ["--algo", "sac-dpc", "--env", "Linear", "-f", str(logs), "--n-episodes", "2"])
     assert result.returncode == 0, result.stderr
@@ -124,15 +135,18 @@ def test_enjoy_reports_episodes_and_the_deployed_return(dpc_run) -> None:
     returns = [float(line.split("return ")[1].split(",")[0]) for line in lines[-3:-1]]
     assert lines[-1].startswith("deployed return ") and lines[-1].endswith(" over 2 episodes")
     assert float(lines[-1].split()[2]) == pytest.approx(np.mean(returns), abs=0.011)
-    best = _module("sb3_dpc.enjoy", ["--run", str(dpc_run), "--load-best", "--n-episodes", "1"])
-    assert best.returncode == 0 and "best_model.zip (sac-dpc)" in best.stdout
+    assert enjoy.main(["--run", str(dpc_run), "--load-best", "--n-episodes", "1"]) == 0
+    assert "best_model.zip (sac-dpc)" in capsys.readouterr().out
     for argv, message in (
         (["--algo", "sac-dpc", "--env", "Linear", "-f", str(logs), "--exp-id", "7"], "no agent found"),
         (["--run", str(dpc_run), "--video", str(dpc_run / "videos")], "ConfoundedLinear-v0 cannot render 'rgb_array'"),
         (["--algo", "sac-dpc"], "give --run RUN_OR_ZIP, or --algo and --env"),
+        (["--run", str(dpc_run), "--n-episodes", "0"], "--n-episodes: must be an integer >= 1"),
     ):
-        result = _module("sb3_dpc.enjoy", argv)
-        assert result.returncode == 2 and message in result.stderr and len(result.stderr.splitlines()) == 1
+        with pytest.raises(SystemExit) as exit_info:
+            enjoy.main(argv)
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and message in err and len(err.splitlines()) == 1
 
 
 @pytest.mark.slow
@@ -165,8 +179,8 @@ def test_optimize_shares_one_study_and_writes_the_best_yaml(tmp_path) -> None:
     assert {"learning_rate", "gamma", "batch_size", "model_train_freq", "rollout_batch_size", "real_ratio"} <= set(section)
     assert section["rollout_schedule"][:3] == [0, 1, 1] and 1 <= section["rollout_schedule"][3] <= 15
     assert {"ensemble_size", "n_elites", "n_proxy_samples", "hidden_sizes"} <= set(section["world_model_kwargs"])
-    second = _module("sb3_dpc.run", [*argv[: argv.index("--n-trials") + 1], "1", *argv[argv.index("--n-trials") + 2 :]])
-    assert second.returncode == 0, second.stderr
+    th.set_num_threads(1)
+    assert run.main([*argv[: argv.index("--n-trials") + 1], "1", *argv[argv.index("--n-trials") + 2 :]]) == 0
     study = optuna.load_study(study_name="linear", storage=storage)
     assert len(study.trials) == 3  # the second worker joined the first one's study
     assert f"best of 3 trials of study 'linear': trial {study.best_trial.number}" in max(
@@ -188,3 +202,41 @@ def test_n_envs_and_normalize_keys(tmp_path) -> None:
     assert hyperparams["normalize_kwargs"] == {"norm_reward": False}  # how rl_zoo3 reads it back
     mean, _ = run.evaluate_run(folder, n_episodes=1, seed=0, device="cpu")
     assert np.isfinite(mean)
+
+
+def test_progress_bar_on_a_terminal(tmp_path) -> None:
+    import os
+    import pty
+
+    master, slave = pty.openpty()
+    argv = _argv("Linear", "sac", tmp_path, n=200)
+    argv.remove("--no-progress")
+    process = subprocess.Popen([sys.executable, "-m", "sb3_dpc.run", *argv], stdout=slave, stderr=slave, env=ENV)
+    os.close(slave)
+    output = b""
+    while True:
+        try:
+            chunk = os.read(master, 4096)
+        except OSError:  # the child closed the terminal
+            break
+        if not chunk:
+            break
+        output += chunk
+    assert process.wait() == 0
+    text = output.decode(errors="replace")
+    assert "━" in text and "200/200" in text  # SB3's (rich) progress bar
+    assert "progress: " not in text  # the plain lines are for files and pipes
+
+
+def test_frame_stack_subproc_envs_and_checkpoints(tmp_path, capsys) -> None:
+    th.set_num_threads(1)
+    argv = _argv("Linear", "sac", tmp_path, n=300, extra_params=("frame_stack:2", "n_envs:2"))
+    assert run.main([*argv, "--vec-env", "subproc", "--save-freq", "100"]) == 0
+    folder = tmp_path / "logs" / "sac" / f"{LINEAR}_1"
+    assert sorted(p.name for p in folder.glob("rl_model_*_steps.zip")) == [
+        "rl_model_100_steps.zip", "rl_model_200_steps.zip", "rl_model_300_steps.zip",
+    ]  # fmt: skip
+    agent, config = run.load_run(folder, device="cpu")
+    assert agent.observation_space.shape == (6,) and config["frame_stack"] == 2  # two stacked 3-dim observations
+    assert enjoy.main(["--run", str(folder), "--load-last-checkpoint", "--n-episodes", "1"]) == 0
+    assert "rl_model_300_steps.zip (sac)" in capsys.readouterr().out
