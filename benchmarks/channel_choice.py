@@ -32,33 +32,33 @@ def passes(rows: list[dict[str, Any]], max_return_shift: float) -> tuple[bool, l
     for r in rows:
         if r["policy"] != "zero" or r["action_confounding"] != 0.0:
             continue
+        where = f"{r['confounding']} ({r['episodes']} episodes)"
         if abs(r["return_shift"]) > max_return_shift:
-            failed.append(f"{r['confounding']}: zero-policy return moved {r['return_shift']:+.0f}")
-        random = [
-            q
-            for q in rows
-            if q["policy"] == "random" and q["action_confounding"] == 0.0 and q["confounding"] == r["confounding"]
-        ]
+            failed.append(f"{where}: zero-policy return moved {r['return_shift']:+.0f}")
+        random = [q for q in rows if q["policy"] == "random" and q["action_confounding"] == 0.0]
+        random = [q for q in random if q["confounding"] == r["confounding"] and q["episodes"] == r["episodes"]]
         if random and r["length_c"] < random[0]["length_c0"]:
-            failed.append(
-                f"{r['confounding']}: zero-policy length {r['length_c']:.0f} < random's {random[0]['length_c0']:.0f}"
-            )
+            failed.append(f"{where}: zero-policy length {r['length_c']:.0f} < random's {random[0]['length_c0']:.0f}")
     return not failed, failed
 
 
 def deployed(rows: list[dict[str, Any]], policy: str) -> dict[str, Any]:
-    """The paper-structure, kappa = 0 row of ``policy``."""
-    return next(r for r in rows if r["policy"] == policy and r["action_confounding"] == 0.0 and r["confounding"] == "paper")
+    """The paper-structure, kappa = 0 row of ``policy`` (of the run with the most episodes)."""
+    rows = [r for r in rows if r["policy"] == policy and r["action_confounding"] == 0.0 and r["confounding"] == "paper"]
+    return max(rows, key=lambda r: r["episodes"])
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sanity", required=True)
+    parser.add_argument("--confirm", default=None, help="rows of the confirmation run at the defaults (sanity.json)")
     parser.add_argument("--error", required=True)
     parser.add_argument("--max-return-shift", type=float, default=300.0)
     parser.add_argument("--out", required=True)
     args = parser.parse_args(argv)
     sanity = json.loads(Path(args.sanity).read_text())
+    if args.confirm:
+        sanity += json.loads(Path(args.confirm).read_text())
     errors = json.loads(Path(args.error).read_text()) if Path(args.error).exists() else []
     groups: dict[tuple, list[dict[str, Any]]] = defaultdict(list)
     for row in sanity:
@@ -77,12 +77,18 @@ def main(argv: list[str] | None = None) -> int:
         "velocity:1 --structures paper complex --episodes 3 --json results/envs/channel_sanity.json",
         "python benchmarks/channel_error.py --channels actuated_velocity:0.25 actuated_velocity:0.5 actuated_velocity:1 "
         "velocity:1 --json results/envs/channel_error.json",
-        f"python benchmarks/channel_choice.py --sanity {args.sanity} --error {args.error} --out {args.out}",
+        "python benchmarks/env_sanity.py --channels actuated_velocity:default --episodes 10 "
+        "--json results/envs/sanity.json --markdown results/envs/sanity.md",
+        f"python benchmarks/channel_choice.py --sanity {args.sanity} --confirm {args.confirm} --error {args.error} "
+        f"--out {args.out}",
         "```",
         "",
-        f"Sanity over structures {', '.join(structures)}; a uniform random and a zero policy; κ = 0 and κ = 1; "
-        f"{sanity[0]['episodes']} episodes of 1000 steps per cell (finiteness and MuJoCo warnings checked with the "
-        "health termination off, returns and lengths with the task's termination). Return: the zero policy's "
+        f"Grid: structures paper and complex, a uniform random and a zero policy, κ = 0 and κ = 1, 3 episodes of "
+        "1000 steps per cell; confirmation of each task's candidate default: all five structures "
+        f"({', '.join(structures)}), 10 episodes (finiteness and MuJoCo warnings checked with the health termination "
+        "off, returns and lengths with the task's termination). A candidate that fails the confirmation is replaced "
+        "by the next smaller c of the grid (Hopper 1 → 0.5, Ant 0.5 → 0.25), whose confirmation is in "
+        "`results/envs/sanity.md`. Return: the zero policy's "
         "deployed (κ = 0) return at c → its shift from c = 0 (paper structure; complex in the JSON). Length: the zero "
         "policy's deployed episode length (c = 0 in brackets). 1-step error: the naive and oracle models' 1-step "
         "interventional MSE at 10k rows (paper structure, 1 seed, CPU scale, Monte-Carlo protocol), raw "

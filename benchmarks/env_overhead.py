@@ -40,7 +40,8 @@ def main() -> None:
         rows.append((task, plain, confounded))
         print(f"{task:24s} plain {plain:8.0f}/s  confounded {confounded:8.0f}/s  ratio {plain / confounded:.2f}")
     lines = [
-        "# Env steps/s: confounded (paper structure, kappa = 1, c = 1) vs plain gymnasium -v5",
+        "# Env steps/s: confounded (default kwargs: paper structure, kappa = 1, actuated_velocity at the task's c) vs plain"
+        " gymnasium -v5",
         "",
         f"Command: `python benchmarks/env_overhead.py --n-steps {args.n_steps} --out {args.out}` "
         f"(uniform random actions, best of {args.repeats}, one CPU core of this 2-core machine).",

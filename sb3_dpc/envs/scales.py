@@ -59,13 +59,14 @@ NATURAL_VELOCITY_SPREAD: dict[str, tuple[float, ...]] = {
 }
 
 #: The default c of the ``actuated_velocity`` channel per task (the other channels default to 1.0): the largest c of
-#: the grid 0.1, 0.25, 0.5, 1 that passes the sanity criteria of ``results/envs/channel_choice.md``; the grid stops
+#: the grid 0.1, 0.25, 0.5, 1 that passes the sanity criteria of ``results/envs/channel_choice.md`` on the grid (3
+#: episodes, paper and complex) and then on the confirmation run (10 episodes, all five structures); the grid stops
 #: at 1, a confounder as strong as one uniform random action per step.
 DEFAULT_STATE_CONFOUNDING: dict[str, float] = {
     "Swimmer": 1.0,
-    "Hopper": 1.0,
+    "Hopper": 0.5,
     "HalfCheetah": 0.25,
-    "Ant": 0.5,
+    "Ant": 0.25,
     "Walker2d": 0.5,
     "InvertedPendulum": 1.0,
     "InvertedDoublePendulum": 1.0,
