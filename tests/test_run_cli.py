@@ -9,7 +9,7 @@ import yaml
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import sb3_dpc  # noqa: F401
-from sb3_dpc import run
+from sb3_dpc import enjoy, run
 from sb3_dpc.algos import ALGOS, SACDPC
 
 TINY = [
@@ -49,7 +49,7 @@ def _cli(argv: list[str], cwd=None) -> subprocess.CompletedProcess:
 
 @pytest.mark.parametrize("env", ["Linear", "InvertedPendulum"])
 @pytest.mark.parametrize("algo", BASE_ALGOS)
-def test_run_each_algo_end_to_end(env: str, algo: str, tmp_path) -> None:
+def test_run_each_algo_end_to_end(env: str, algo: str, tmp_path, capsys) -> None:
     th.set_num_threads(1)
     assert run.main(_argv(env, algo, tmp_path)) == 0
     (folder,) = (tmp_path / "logs" / algo).iterdir()
@@ -81,6 +81,11 @@ def test_run_each_algo_end_to_end(env: str, algo: str, tmp_path) -> None:
     mean, std = run.evaluate_run(folder, n_episodes=1, seed=0, device="cpu")
     assert np.isfinite(mean)
     assert list((tmp_path / "tb" / env_id).iterdir())[0].name == f"{algo.upper()}_1"
+    capsys.readouterr()
+    assert enjoy.main(["--algo", algo, "--env", env, "-f", str(tmp_path / "logs"), "--n-episodes", "1"]) == 0
+    shown = capsys.readouterr().out.splitlines()
+    assert shown[-3] == f"{folder / f'{env_id}.zip'} ({algo}) in {env_id}, kappa = 0:"
+    assert float(shown[-1].split()[2]) == pytest.approx(mean, abs=0.01)  # deterministic: the same deployed return
 
 
 def test_run_writes_model_scalars_to_tensorboard(tmp_path) -> None:
