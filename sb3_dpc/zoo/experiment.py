@@ -257,6 +257,7 @@ def train(
     :raises RunInputError: bad input found before the first env step, named with what is allowed; no run folder is
         left then
     """
+    called_with = {key: os.fspath(value) if isinstance(value, os.PathLike) else value for key, value in locals().items()}
     try:
         check_run_options(verbose, log_interval, n_eval_envs, save_freq)
         trained = trained_zip = None
@@ -274,7 +275,8 @@ def train(
     run.params_dir.mkdir(parents=True)
     tb_root = None if tensorboard_log is None else os.path.join(tensorboard_log, env_id)
     tb_before = set(os.listdir(tb_root)) if tb_root is not None and os.path.isdir(tb_root) else set()
-    saved_args = {**(args or {}), "algo": algo, "env": env_id, "seed": seed}
+    saved_args = {**(called_with if args is None else args), "algo": algo, "env": env_id, "seed": seed}
+    saved_args.pop("args", None)
     saved_args["trained_agent"] = None if trained_zip is None else str(trained_zip)
     agent: SAC | None = None
     start_steps = 0
