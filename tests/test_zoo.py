@@ -180,12 +180,12 @@ def test_optimize_shares_one_study_and_writes_the_best_yaml(tmp_path) -> None:
     assert section["rollout_schedule"][:3] == [0, 1, 1] and 1 <= section["rollout_schedule"][3] <= 15
     assert {"ensemble_size", "n_elites", "n_proxy_samples", "hidden_sizes"} <= set(section["world_model_kwargs"])
     th.set_num_threads(1)
-    assert run.main([*argv[: argv.index("--n-trials") + 1], "1", *argv[argv.index("--n-trials") + 2 :]]) == 0
+    second = [*argv, "--n-jobs", "2", "--pruner", "halving"]  # the last --pruner wins
+    assert run.main(second) == 0
     study = optuna.load_study(study_name="linear", storage=storage)
-    assert len(study.trials) == 3  # the second worker joined the first one's study
-    assert f"best of 3 trials of study 'linear': trial {study.best_trial.number}" in max(
-        (tmp_path / "logs" / "sac-dpc").glob("report_*_1-trials-*.yml")
-    ).read_text()
+    assert len(study.trials) == 4  # the second worker (two trials in parallel) joined the first one's study
+    reports = sorted((tmp_path / "logs" / "sac-dpc").glob("report_*_2-trials-*.yml"), key=lambda path: path.stat().st_mtime)
+    assert f"best of 4 trials of study 'linear': trial {study.best_trial.number}" in reports[-1].read_text()
 
 
 def test_n_envs_and_normalize_keys(tmp_path) -> None:
