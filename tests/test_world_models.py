@@ -433,7 +433,13 @@ def test_make_world_model_and_constructor_errors() -> None:
     assert isinstance(make_world_model("naive", 3, 2, 2), NaiveWorldModel)
     bridge = make_world_model("bridge", 3, 2, (4, 1))
     assert isinstance(bridge, BridgeWorldModel) and (bridge.proxy_w_dim, bridge.proxy_z_dim) == (4, 1)
-    with pytest.raises(ValueError, match=r"allowed: \['naive', 'dpc', 'bridge'\]"):
+    adjusted = make_world_model("adjusted", 3, 2, (4, 1))
+    assert isinstance(adjusted, AdjustedWorldModel) and adjusted.proxy_w_dim == 4
+    with pytest.raises(ValueError, match="proxy_w_dim must be >= 1"):
+        make_world_model("adjusted", 3, 2, 0)
+    with pytest.raises(ValueError, match="n_proxy_samples must be >= 1"):
+        AdjustedWorldModel(3, 2, 2, n_proxy_samples=0)
+    with pytest.raises(ValueError, match=r"allowed: \['naive', 'dpc', 'bridge', 'adjusted'\]"):
         make_world_model("mbpo", 3, 2, 2)
     with pytest.raises(ValueError, match=r"n_elites must be in \[1, ensemble_size=3\]"):
         NaiveWorldModel(3, 2, ensemble_size=3, n_elites=4)
