@@ -89,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
         "off, returns and lengths with the task's termination). A candidate that fails the confirmation is replaced "
         "by the next smaller c of the grid (Hopper 1 → 0.5, Ant 0.5 → 0.25), whose confirmation is in "
         "`results/envs/sanity.md`. Return: the zero policy's "
-        "deployed (κ = 0) return at c → its shift from c = 0 (paper structure; complex in the JSON). Length: the zero "
+        "deployed (κ = 0) return at c → its shift from c = 0 (paper structure, from the run with the most episodes; "
+        "the other structures in the JSON). Length: the zero "
         "policy's deployed episode length (c = 0 in brackets). 1-step error: the naive and oracle models' 1-step "
         "interventional MSE at 10k rows (paper structure, 1 seed, CPU scale, Monte-Carlo protocol), raw "
         "[standardised]; the gap naive − oracle is the confounding bias the benchmark can see.",
@@ -98,9 +99,9 @@ def main(argv: list[str] | None = None) -> int:
         f"(2) the zero policy's deployed return moved by at most {args.max_return_shift:.0f}; (3) the zero policy's "
         "deployed episodes no shorter than the random policy's without the confounder.",
         "",
-        "| channel | c | task | passes | zero-policy return (shift) | zero-policy length | random-policy return shift "
-        "| naive 1-step | oracle 1-step | gap naive − oracle |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| channel | c | task | passes | episodes | zero-policy return (shift) | zero-policy length "
+        "| random-policy return shift | naive 1-step | oracle 1-step | gap naive − oracle |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     defaults: dict[str, float] = {}
     for effect, c in channels:
@@ -111,18 +112,7 @@ def main(argv: list[str] | None = None) -> int:
             ok, failed = passes(rows, args.max_return_shift)
             if ok and effect == "actuated_velocity":
                 defaults[task] = max(defaults.get(task, 0.0), c)
-            zero = next(
-                (r for r in rows if r["policy"] == "zero" and r["action_confounding"] == 0.0 and r["confounding"] == "paper"),
-                None,
-            )
-            rand = next(
-                (
-                    r
-                    for r in rows
-                    if r["policy"] == "random" and r["action_confounding"] == 0.0 and r["confounding"] == "paper"
-                ),
-                None,
-            )
+            zero, rand = (deployed(rows, policy) for policy in ("zero", "random"))
             naive, oracle = (error_index.get((effect, c, task, m)) for m in ("naive", "oracle"))
             err = (
                 [f"{m['mse']:.3f} [{m['mse_standardised']:.3f}]" for m in (naive, oracle)]
@@ -131,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
                 else ["–", "–", "–"]
             )
             verdict = "yes" if ok else "no: " + "; ".join(failed)
-            cells = [effect, f"{c:g}", task, verdict]
+            cells = [effect, f"{c:g}", task, verdict, str(zero["episodes"])]
             cells += [
                 f"{zero['return_c']:.0f} ({zero['return_shift']:+.0f})",
                 f"{zero['length_c']:.0f} ({zero['length_c0']:.0f})",
