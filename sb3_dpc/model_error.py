@@ -249,8 +249,8 @@ def markdown_report(
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_benchmark_arguments(parser: argparse.ArgumentParser) -> None:
+    """The benchmark's grid and protocol flags (shared by ``python -m sb3_dpc.sweep model-error``)."""
     parser.add_argument("--task", nargs="+", default=["Hopper"], help="task names (Hopper, ..., Linear) or env ids")
     parser.add_argument("--confounding", nargs="+", default=["paper"], choices=CONFOUNDING_STRUCTURES)
     parser.add_argument("--n-steps", nargs="+", type=int, default=[1000, 10000, 20000, 30000])
@@ -271,6 +271,32 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--protocol", default="monte_carlo", choices=PROTOCOLS, help="model rollout protocol")
     parser.add_argument("--rollouts", type=int, default=32, help="sampled model rollouts per start (monte_carlo)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest here)")
+
+
+def benchmark_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    """
+    :func:`run_benchmark`'s keyword arguments other than the tasks, structures and seeds, from the flags of
+    :func:`add_benchmark_arguments`.
+
+    :raises ValueError: a bad ``key:value`` pair
+    """
+    common = parse_key_values(args.model_kwargs, "--model-kwargs")
+    model_kwargs = {
+        "naive": {**common, **parse_key_values(args.naive_kwargs, "--naive-kwargs")},
+        "dpc": {**common, **parse_key_values(args.dpc_kwargs, "--dpc-kwargs")},
+        "adjusted": parse_key_values(args.adjusted_kwargs, "--adjusted-kwargs"),
+    }
+    return {
+        "n_steps": args.n_steps, "horizons": args.horizons, "models": args.models,
+        "env_kwargs": parse_key_values(args.env_kwargs, "--env-kwargs"), "model_kwargs": model_kwargs,
+        "n_starts": args.n_starts, "mc_samples": args.mc_samples, "episode_length": args.episode_length,
+        "eval_steps": args.eval_steps, "protocol": args.protocol, "n_rollouts": args.rollouts,
+    }  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_benchmark_arguments(parser)
     parser.add_argument("--json", default=None, help="write the rows (and aggregates) here")
     parser.add_argument("--markdown", default=None, help="write the tables here")
     parser.add_argument("--no-progress", action="store_true")
@@ -289,35 +315,13 @@ def main(argv: list[str] | None = None) -> int:
         horizons = sorted({row["horizon"] for row in rows})
         return _write_outputs(rows, n_steps, horizons, args, command)
     try:
-        common = parse_key_values(args.model_kwargs, "--model-kwargs")
-        model_kwargs = {
-            "naive": {**common, **parse_key_values(args.naive_kwargs, "--naive-kwargs")},
-            "dpc": {**common, **parse_key_values(args.dpc_kwargs, "--dpc-kwargs")},
-            "adjusted": parse_key_values(args.adjusted_kwargs, "--adjusted-kwargs"),
-        }
-        env_kwargs = parse_key_values(args.env_kwargs, "--env-kwargs")
+        kwargs = benchmark_kwargs(args)
         for task in args.task:
             resolve_env_id(task)
     except ValueError as error:
         parser.error(str(error))
     th.set_num_threads(args.threads)
-    rows = run_benchmark(
-        args.task,
-        args.confounding,
-        args.n_steps,
-        args.horizons,
-        list(range(args.seeds)),
-        args.models,
-        env_kwargs,
-        model_kwargs,
-        n_starts=args.n_starts,
-        mc_samples=args.mc_samples,
-        episode_length=args.episode_length,
-        eval_steps=args.eval_steps,
-        progress=not args.no_progress,
-        protocol=args.protocol,
-        n_rollouts=args.rollouts,
-    )
+    rows = run_benchmark(args.task, args.confounding, seeds=list(range(args.seeds)), progress=not args.no_progress, **kwargs)
     return _write_outputs(rows, args.n_steps, args.horizons, args, command)
 
 

@@ -1,0 +1,145 @@
+"""
+rliable aggregation of a training sweep's rows (Agarwal et al. 2021, "Deep RL at the edge of the statistical
+precipice"): per task, the IQM of the final deployed return over seeds with stratified-bootstrap 95 % CIs, the
+probability of improvement of one algorithm over another, performance profiles (fraction of runs above a return
+tau) and IQM learning curves with CI bands. Each task is its own score matrix (runs × 1 task): returns of
+different tasks are not on one scale, so nothing is averaged across tasks.
+"""
+
+import contextlib
+import warnings
+from collections import defaultdict
+from collections.abc import Iterator, Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
+from rliable import library as rly
+from rliable import metrics
+
+#: (sac-dpc vs sac-mbpo, and vs the unconfounded reference), the comparisons the issue asks for
+DEFAULT_PAIRS: tuple[tuple[str, str], ...] = (("sac-dpc", "sac-mbpo"), ("sac-dpc", "sac-mbpo-oracle"))
+
+
+@contextlib.contextmanager
+def _arch_random_state() -> Iterator[None]:
+    """arch's bootstrap (under rliable) warns that its ``random_state`` argument will go; it still takes it."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
+        yield
+
+
+class Group(NamedTuple):
+    """The runs of one task (and variant): ``algo -> rows`` of the done training cells with evaluations."""
+
+    env: str
+    variant: str
+    runs: dict[str, list[dict[str, Any]]]
+
+    @property
+    def name(self) -> str:
+        return self.env + (f" [{self.variant}]" if self.variant else "")
+
+
+def group_rows(rows: Sequence[dict[str, Any]]) -> tuple[list[Group], list[dict[str, Any]]]:
+    """
+    The done training rows with evaluations, grouped by (env, variant) and algo (seed order); and the rows left out
+    (failed cells, runs without evaluations, other kinds), each with the reason in ``"left_out"``.
+    """
+    groups: dict[tuple[str, str], dict[str, list[dict[str, Any]]]] = defaultdict(lambda: defaultdict(list))
+    left_out = []
+    for row in rows:
+        if row.get("kind") != "train":
+            continue
+        if row["status"] != "done":
+            left_out.append({**row, "left_out": f"failed: {row.get('error', '')}"})
+        elif "final_deployed_return" not in row:
+            left_out.append({**row, "left_out": "no evaluations (run with --eval-freq -1)"})
+        else:
+            groups[(row["env"], row.get("variant", ""))][row["algo"]].append(row)
+    out = []
+    for (env, variant), runs in groups.items():
+        ordered = {algo: sorted(group, key=lambda row: row["seed"]) for algo, group in runs.items()}
+        out.append(Group(env, variant, ordered))
+    return out, left_out
+
+
+def final_scores(group: Group) -> dict[str, np.ndarray]:
+    """``algo -> (n_seeds, 1)`` matrix of final deployed returns (rliable's runs × tasks)."""
+    return {algo: np.array([[row["final_deployed_return"]] for row in runs]) for algo, runs in group.runs.items()}
+
+
+def iqm_estimates(scores: dict[str, np.ndarray], reps: int = 2000, seed: int = 0) -> dict[str, tuple[float, float, float]]:
+    """``algo -> (IQM, CI low, CI high)``: the interquartile mean with its stratified-bootstrap 95 % CI."""
+    with _arch_random_state():
+        point, interval = rly.get_interval_estimates(
+            scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps, random_state=np.random.RandomState(seed)
+        )
+    return {algo: (float(point[algo][0]), float(interval[algo][0, 0]), float(interval[algo][1, 0])) for algo in scores}
+
+
+def improvement_probabilities(
+    scores: dict[str, np.ndarray], pairs: Sequence[tuple[str, str]] = DEFAULT_PAIRS, reps: int = 2000, seed: int = 0
+) -> dict[tuple[str, str], tuple[float, float, float]]:
+    """
+    ``(x, y) -> (P(X > Y), CI low, CI high)`` for the pairs whose both algorithms have runs: the probability that a
+    run of X beats a run of Y (Mann-Whitney U / (n_x n_y)) with a stratified independent bootstrap 95 % CI.
+    """
+    present = [(x, y) for x, y in pairs if x in scores and y in scores]
+    if not present:
+        return {}
+    with _arch_random_state():
+        point, interval = rly.get_interval_estimates(
+            {f"{x},{y}": [scores[x], scores[y]] for x, y in present},
+            metrics.probability_of_improvement,
+            reps=reps,
+            random_state=np.random.RandomState(seed),
+        )
+    out = {}
+    for x, y in present:
+        low, high = np.ravel(interval[f"{x},{y}"])
+        out[(x, y)] = (float(point[f"{x},{y}"]), float(low), float(high))
+    return out
+
+
+def performance_profiles(
+    scores: dict[str, np.ndarray], n_taus: int = 101, reps: int = 2000
+) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """
+    Score distributions: for each tau on a grid over the observed returns, the fraction of runs above tau, with
+    95 % CIs; returns ``(taus, profiles, profile_cis)``.
+    """
+    values = np.concatenate([matrix.ravel() for matrix in scores.values()])
+    taus = np.linspace(values.min(), values.max(), n_taus)
+    with _arch_random_state():
+        profiles, cis = rly.create_performance_profile(scores, taus, reps=reps)
+    return taus, profiles, cis
+
+
+class Curves(NamedTuple):
+    """IQM learning curves: evaluation steps, ``algo -> IQM`` per step and ``algo -> (2, steps)`` CI."""
+
+    timesteps: np.ndarray
+    iqm: dict[str, np.ndarray]
+    ci: dict[str, np.ndarray]
+    dropped_steps: dict[str, int]
+
+
+def learning_curves(group: Group, reps: int = 2000, seed: int = 0) -> Curves:
+    """
+    The IQM over seeds of the deployed return at each evaluation step, with stratified-bootstrap 95 % CIs; steps
+    are those every run of the group evaluated at (``dropped_steps``: how many of an algo's steps were not).
+    """
+    common = sorted(set.intersection(*(set(row["timesteps"]) for runs in group.runs.values() for row in runs)))
+    curves: dict[str, np.ndarray] = {}
+    dropped: dict[str, int] = {}
+    for algo, runs in group.runs.items():
+        by_step = [dict(zip(row["timesteps"], row["deployed_return"], strict=True)) for row in runs]
+        curves[algo] = np.array([[[returns[step] for step in common]] for returns in by_step])  # runs × 1 × steps
+        dropped[algo] = max(len(row["timesteps"]) for row in runs) - len(common)
+
+    def iqm_per_step(scores: np.ndarray) -> np.ndarray:
+        return np.array([metrics.aggregate_iqm(scores[..., step]) for step in range(scores.shape[-1])])
+
+    with _arch_random_state():
+        point, interval = rly.get_interval_estimates(curves, iqm_per_step, reps=reps, random_state=np.random.RandomState(seed))
+    return Curves(np.array(common), point, interval, dropped)

@@ -1,0 +1,221 @@
+"""
+Every table and figure of a sweep, from its rows alone (``<sweep>/rows/*.json`` and the command in ``grid.json``):
+
+    python -m sb3_dpc.report results/sweeps/linear
+
+Training rows: ``report.md`` (per task: IQM of the final deployed return with stratified-bootstrap 95 % CIs, the
+probability of improvement of sac-dpc over sac-mbpo and over sac-mbpo-oracle, wall clock per env step, and the
+cells left out with why), ``report.json`` (the same numbers), ``learning_curves.png`` (IQM with 95 % CI bands) and
+``performance_profiles.png``. Model-error rows: ``model_error.md`` (the tables of ``python -m sb3_dpc.model_error``).
+"""
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.figure import Figure
+from rliable import plot_utils
+
+from sb3_dpc.cli import OneLineArgumentParser, positive_int
+from sb3_dpc.experiments.aggregate import (
+    DEFAULT_PAIRS,
+    Group,
+    final_scores,
+    group_rows,
+    improvement_probabilities,
+    iqm_estimates,
+    learning_curves,
+    performance_profiles,
+)
+from sb3_dpc.experiments.sweep import GRID_FILE, read_grid, read_rows
+from sb3_dpc.model_error import aggregate, markdown_report
+from sb3_dpc.utils import atomic_write_json, atomic_write_text
+
+
+def _save(fig: Figure, path: Path) -> None:
+    tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
+    fig.savefig(tmp, dpi=120)
+    tmp.replace(path)
+
+
+def _timing(runs: list[dict[str, Any]]) -> dict[str, float]:
+    timings = [row["timing"] for row in runs]
+    return {
+        "ms_per_env_step": 1000 * float(np.mean([t["wall_seconds"] / t["n_timesteps"] for t in timings])),
+        "wall_seconds": float(np.mean([t["wall_seconds"] for t in timings])),
+        "model_fit_seconds": float(np.mean([t.get("model_fit_seconds", 0.0) for t in timings])),
+        "rollout_seconds": float(np.mean([t.get("rollout_seconds", 0.0) for t in timings])),
+    }
+
+
+def summarise(groups: list[Group], reps: int, seed: int) -> list[dict[str, Any]]:
+    """Per group: IQM ± CI and timing per algo, and the probabilities of improvement (JSON-able)."""
+    out = []
+    for group in groups:
+        scores = final_scores(group)
+        iqm = iqm_estimates(scores, reps, seed)
+        algos = [
+            {
+                "algo": algo,
+                "n_seeds": len(runs),
+                "seeds": [row["seed"] for row in runs],
+                "final_step": max(row["timesteps"][-1] for row in runs),
+                "iqm": iqm[algo][0],
+                "ci": [iqm[algo][1], iqm[algo][2]],
+                "mean": float(scores[algo].mean()),
+                **_timing(runs),
+            }
+            for algo, runs in group.runs.items()
+        ]
+        improvement = [
+            {"x": x, "y": y, "probability": p, "ci": [low, high]}
+            for (x, y), (p, low, high) in improvement_probabilities(scores, DEFAULT_PAIRS, reps, seed).items()
+        ]
+        out.append({"env": group.env, "variant": group.variant, "algos": algos, "probability_of_improvement": improvement})
+    return out
+
+
+def markdown(summary: list[dict[str, Any]], left_out: list[dict[str, Any]], commands: list[str], reps: int) -> str:
+    """``report.md``: the commands, then per group the IQM table, the probabilities of improvement and the timing."""
+    lines = [f"Sweep: `{commands[0]}`", "", f"Report: `{commands[1]}`", ""]
+    lines += [
+        f"Final deployed return (kappa = 0, the last evaluation of each run): IQM over seeds [stratified-bootstrap "
+        f"95 % CI, {reps} resamples] (rliable). Probability of improvement P(X > Y): the chance that a run of X beats "
+        "a run of Y, with its 95 % CI.",
+        "",
+    ]
+    for entry in summary:
+        name = entry["env"] + (f" [{entry['variant']}]" if entry["variant"] else "")
+        lines += [f"### {name}", "", "| algo | seeds | env steps | IQM [95 % CI] | mean | ms per env step | model fit s | "
+                  "rollout s |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        for algo in entry["algos"]:
+            lines.append(
+                f"| {algo['algo']} | {algo['n_seeds']} | {algo['final_step']} | {algo['iqm']:.2f} "
+                f"[{algo['ci'][0]:.2f}, {algo['ci'][1]:.2f}] | {algo['mean']:.2f} | {algo['ms_per_env_step']:.1f} | "
+                f"{algo['model_fit_seconds']:.1f} | {algo['rollout_seconds']:.1f} |"
+            )
+        if entry["probability_of_improvement"]:
+            lines += ["", "| X | Y | P(X > Y) [95 % CI] |", "|---|---|---|"]
+            for pair in entry["probability_of_improvement"]:
+                lines.append(
+                    f"| {pair['x']} | {pair['y']} | {pair['probability']:.2f} [{pair['ci'][0]:.2f}, {pair['ci'][1]:.2f}] |"
+                )
+        lines.append("")
+    if left_out:
+        lines += ["Cells left out of the aggregates:", ""]
+        lines += [f"- {row['cell']}: {row['left_out']}" for row in left_out]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot_learning_curves(groups: list[Group], reps: int, seed: int) -> tuple[Figure, dict[str, dict[str, int]]]:
+    """IQM learning curves with 95 % CI bands, one panel per group; also the evaluation steps dropped per algo."""
+    fig = Figure(figsize=(6 * len(groups), 4.5))
+    axes = np.atleast_1d(fig.subplots(1, len(groups)))
+    dropped = {}
+    for ax, group in zip(axes, groups, strict=True):
+        curves = learning_curves(group, reps, seed)
+        plot_utils.plot_sample_efficiency_curve(
+            curves.timesteps, curves.iqm, curves.ci, algorithms=list(curves.iqm), ax=ax, xlabel="env steps",
+            ylabel="deployed return (IQM)", labelsize="medium", ticklabelsize="small",
+        )  # fmt: skip
+        ax.set_title(f"{group.name}: IQM, 95 % CI")
+        ax.legend(fontsize="small")
+        dropped[group.name] = curves.dropped_steps
+    fig.tight_layout()
+    return fig, dropped
+
+
+def plot_performance_profiles(groups: list[Group], reps: int) -> Figure:
+    """Score distributions (fraction of runs with a final deployed return above tau), one panel per group."""
+    fig = Figure(figsize=(6 * len(groups), 4.5))
+    axes = np.atleast_1d(fig.subplots(1, len(groups)))
+    for ax, group in zip(axes, groups, strict=True):
+        taus, profiles, cis = performance_profiles(final_scores(group), reps=reps)
+        plot_utils.plot_performance_profiles(
+            profiles, taus, performance_profile_cis=cis, ax=ax, xlabel=r"final deployed return ($\tau$)",
+            ylabel=r"fraction of runs with return > $\tau$", labelsize="medium", ticklabelsize="small",
+        )  # fmt: skip
+        ax.set_title(group.name)
+        ax.legend(ax.get_lines(), list(profiles), fontsize="small")
+    fig.tight_layout()
+    return fig
+
+
+def write_report(
+    sweep: str | Path, out: str | Path | None = None, reps: int = 2000, seed: int = 0, command: str = ""
+) -> list[Path]:
+    """
+    Regenerate the sweep's tables and figures from its rows; returns the files written.
+
+    :param sweep: the sweep's results folder
+    :param out: where to write (default ``<sweep>/report``)
+    :param reps: bootstrap resamples
+    :param seed: the bootstrap's seed
+    :param command: the report command, written into ``report.md``
+    :raises ValueError: not a sweep folder, or no rows
+    """
+    sweep = Path(sweep)
+    if not (sweep / GRID_FILE).exists():
+        raise ValueError(f"{sweep} is not a sweep folder (it needs {GRID_FILE}; python -m sb3_dpc.sweep writes one)")
+    rows = read_rows(sweep)
+    if not rows:
+        raise ValueError(f"{sweep} has no rows yet (rows/*.json): run its sweep first")
+    out = Path(out) if out is not None else sweep / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    commands = [read_grid(sweep)["command"], command]
+    written = []
+    groups, left_out = group_rows(rows)
+    if groups or left_out:
+        summary = summarise(groups, reps, seed)
+        payload: dict[str, Any] = {"sweep": commands[0], "report": command, "reps": reps, "groups": summary}
+        payload["left_out"] = [{"cell": row["cell"], "why": row["left_out"]} for row in left_out]
+        if groups:
+            curves, dropped = plot_learning_curves(groups, reps, seed)
+            payload["learning_curve_dropped_steps"] = dropped
+            _save(curves, out / "learning_curves.png")
+            _save(plot_performance_profiles(groups, reps), out / "performance_profiles.png")
+            written += [out / "learning_curves.png", out / "performance_profiles.png"]
+        atomic_write_json(out / "report.json", payload)
+        atomic_write_text(out / "report.md", markdown(summary, left_out, commands, reps))
+        written += [out / "report.json", out / "report.md"]
+    model_rows = [
+        cell_row for row in rows if row["kind"] == "model_error" and row["status"] == "done" for cell_row in row["rows"]
+    ]
+    if model_rows:
+        tables = markdown_report(
+            aggregate(model_rows), sorted({r["n_steps"] for r in model_rows}), sorted({r["horizon"] for r in model_rows})
+        )
+        failed = [
+            f"- {row['cell']}: failed: {row.get('error', '')}"
+            for row in rows
+            if row["kind"] == "model_error" and row["status"] != "done"
+        ]
+        text = f"Sweep: `{commands[0]}`\n\nReport: `{command}`\n\n{tables}\n"
+        if failed:
+            text += "\nCells left out (failed):\n\n" + "\n".join(failed) + "\n"
+        atomic_write_text(out / "model_error.md", text)
+        written.append(out / "model_error.md")
+    return written
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = OneLineArgumentParser(
+        prog="sb3_dpc.report", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("sweep", help="a sweep's results folder (python -m sb3_dpc.sweep --out)")
+    parser.add_argument("--out", default=None, help="where to write (default <sweep>/report)")
+    parser.add_argument("--reps", type=positive_int, default=2000, help="bootstrap resamples")
+    parser.add_argument("--seed", type=int, default=0, help="the bootstrap's seed")
+    args = parser.parse_args(argv)
+    command = "python -m sb3_dpc.report " + shlex.join(sys.argv[1:] if argv is None else argv)
+    try:
+        written = write_report(args.sweep, args.out, args.reps, args.seed, command)
+    except ValueError as error:
+        parser.error(str(error))
+    for path in written:
+        print(f"wrote {path}")
+    return 0

@@ -1,0 +1,112 @@
+"""
+Run a grid of training runs or model-error cells as Ray tasks (one CPU each):
+
+    python -m sb3_dpc.sweep train --env Linear --algo sac-dpc sac-mbpo --seeds 0 1 2 --preset cpu -n 2000 \\
+        --out results/sweeps/linear
+    python -m sb3_dpc.sweep model-error --task Linear --confounding paper --seeds 2 --n-steps 1000 --horizons 1 \\
+        --out results/sweeps/linear_model_error
+
+Each training cell is exactly ``python -m sb3_dpc.run`` with the cell's arguments (its run folder inside the
+cell's folder); each model-error cell is the ``python -m sb3_dpc.model_error`` grid at one task, structure and
+seed. Embedded local Ray on the machine's cores by default; ``--address`` joins a running cluster
+(``ray start --head`` prints the address); ``--workers 1`` runs in this process without Ray. Re-running the same
+command skips the finished cells. Exit status 0 when every cell is done, 1 when some failed, 2 on bad input.
+"""
+
+import argparse
+import shlex
+import sys
+
+from sb3_dpc.algos import ALGOS
+from sb3_dpc.cli import OneLineArgumentParser, positive_int
+from sb3_dpc.envs.confounding import CONFOUNDING_STRUCTURES
+from sb3_dpc.experiments.cells import Cell
+from sb3_dpc.experiments.grid import model_error_cells, train_cells
+from sb3_dpc.experiments.sweep import run_sweep
+from sb3_dpc.hyperparams import PRESETS
+from sb3_dpc.model_error import add_benchmark_arguments, benchmark_kwargs
+from sb3_dpc.utils import parse_key_values
+
+
+def _sweep_options() -> argparse.ArgumentParser:
+    options = argparse.ArgumentParser(add_help=False)
+    group = options.add_argument_group("sweep")
+    group.add_argument("--out", required=True, help="the sweep's results folder (an existing one is resumed)")
+    group.add_argument("--workers", type=positive_int, default=None, help="cells at a time (default: all cores; 1: no Ray)")
+    group.add_argument("--address", default=None, help="join this Ray cluster (e.g. 'auto' or <head-ip>:6379)")
+    group.add_argument("--retries", type=int, default=0, help="further attempts of a failed cell")
+    group.add_argument("--no-progress", action="store_true", help="no bar and no per-cell lines (sweep.log only)")
+    return options
+
+
+def make_parser() -> argparse.ArgumentParser:
+    """The ``python -m sb3_dpc.sweep`` parser (subcommands ``train`` and ``model-error``)."""
+    parser = OneLineArgumentParser(
+        prog="sb3_dpc.sweep", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    commands = parser.add_subparsers(dest="kind", required=True, parser_class=OneLineArgumentParser)
+    options = _sweep_options()
+    train = commands.add_parser("train", parents=[options], help="env × algo × seed × variants of python -m sb3_dpc.run")
+    train.add_argument("--env", nargs="+", default=["Hopper"], help="task names or env ids")
+    train.add_argument("--algo", nargs="+", default=["sac-dpc"], help=f"any of {', '.join(ALGOS)}")
+    train.add_argument("--seeds", nargs="+", type=int, default=[0], help="the seeds (e.g. 0 1 2 3 4)")
+    train.add_argument("-n", "--n-timesteps", type=int, default=None, help="-n of every run")
+    train.add_argument("--eval-freq", type=int, default=None, help="--eval-freq of every run")
+    train.add_argument("--eval-episodes", type=int, default=None, help="--eval-episodes of every run")
+    train.add_argument("--preset", default="full", choices=PRESETS)
+    train.add_argument("-conf", "--conf-file", dest="conf", default=None, help="-conf of every run")
+    train.add_argument("-params", "--hyperparams", dest="params", nargs="*", default=[], help="-params of every run")
+    train.add_argument("--env-kwargs", nargs="*", default=[], help="--env-kwargs of every run")
+    train.add_argument("--vary", nargs="*", default=[], help="key:[v1, v2, ...]: a grid dimension of -params")
+    train.add_argument("--vary-env-kwargs", nargs="*", default=[], help="key:[v1, v2, ...]: a grid dimension of env kwargs")
+    train.add_argument("--verbose", type=int, default=None, choices=[0, 1, 2], help="--verbose of every run")
+    train.add_argument("--threads", type=positive_int, default=1, help="torch threads per cell")
+    model_error = commands.add_parser(
+        "model-error", parents=[options], help="task × confounding × seed cells of python -m sb3_dpc.model_error"
+    )
+    add_benchmark_arguments(model_error)
+    return parser
+
+
+def grid_cells(args: argparse.Namespace) -> list[Cell]:
+    """
+    The cells of the parsed command.
+
+    :raises ValueError: bad input, named with what is allowed
+    """
+    if args.kind == "train":
+        return train_cells(
+            args.env, args.algo, args.seeds, params=parse_key_values(args.params, "-params"),
+            env_kwargs=parse_key_values(args.env_kwargs, "--env-kwargs"),
+            vary_params=parse_key_values(args.vary, "--vary"),
+            vary_env_kwargs=parse_key_values(args.vary_env_kwargs, "--vary-env-kwargs"), preset=args.preset,
+            conf=args.conf, n_timesteps=args.n_timesteps, eval_freq=args.eval_freq, eval_episodes=args.eval_episodes,
+            run_flags=[] if args.verbose is None else ["--verbose", str(args.verbose)], threads=args.threads,
+        )  # fmt: skip
+    for structure in args.confounding:
+        if structure not in CONFOUNDING_STRUCTURES:
+            raise ValueError(f"confounding must be one of {CONFOUNDING_STRUCTURES}, got {structure!r}")
+    if args.seeds < 1:
+        raise ValueError(f"--seeds must be >= 1 (seeds 0 .. N-1), got {args.seeds}")
+    return model_error_cells(args.task, args.confounding, list(range(args.seeds)), benchmark_kwargs(args), args.threads)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = make_parser()
+    args = parser.parse_args(argv)
+    command = "python -m sb3_dpc.sweep " + shlex.join(sys.argv[1:] if argv is None else argv)
+    try:
+        cells = grid_cells(args)
+        if args.retries < 0:
+            raise ValueError(f"--retries must be >= 0, got {args.retries}")
+        rows = run_sweep(
+            cells, args.out, workers=args.workers, address=args.address, retries=args.retries, command=command,
+            progress=not args.no_progress,
+        )  # fmt: skip
+    except ValueError as error:
+        parser.error(str(error))
+    failed = [row for row in rows if row["status"] != "done"]
+    print(f"{len(rows) - len(failed)} of {len(cells)} cells done; rows in {args.out}/rows/")
+    for row in failed:
+        print(f"failed: {row['cell']}: {row['error']} (log: {args.out}/cells/{row['cell']}/cell.log)")
+    return 1 if failed else 0

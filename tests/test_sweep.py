@@ -1,0 +1,211 @@
+import json
+import os
+
+import numpy as np
+import pytest
+import ray
+import yaml
+
+from sb3_dpc.experiments import aggregate
+from sb3_dpc.experiments.cells import COMPLETE_FILE, Cell
+from sb3_dpc.experiments.grid import flow_value, model_error_cells, train_cells
+from sb3_dpc.experiments.report import write_report
+from sb3_dpc.experiments.sweep import GRID_FILE, read_rows, run_sweep
+from sb3_dpc.experiments.sweep_cli import main as sweep_main
+from sb3_dpc.model_error import run_benchmark
+
+TINY = {
+    "learning_starts": 100,
+    "batch_size": 32,
+    "buffer_size": 2000,
+    "gradient_steps": 1,
+    "policy_kwargs": {"net_arch": [16, 16]},
+}
+TINY_MODEL_BASED = {
+    "model_train_freq": 100,
+    "rollout_batch_size": 40,
+    "rollout_schedule": [0, 1, 1, 2],
+    "world_model_kwargs": {"ensemble_size": 2, "n_elites": 1, "hidden_sizes": [16, 16], "weight_decays": [0, 0, 0]},
+    "model_fit_kwargs": {"max_epochs": 2},
+}
+LINEAR = "ConfoundedLinear-v0"
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    """Embedded Ray on this machine's 2 cores, shut down after the module's tests."""
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def _cells(algos=("sac", "sac-dpc"), env_kwargs=None, seeds=(0,)) -> list[Cell]:
+    algo_params = {"sac-dpc": TINY_MODEL_BASED} if "sac-dpc" in algos else None
+    return train_cells(
+        ["Linear"], list(algos), list(seeds), params=TINY, algo_params=algo_params,
+        env_kwargs=env_kwargs, preset="cpu", n_timesteps=300, eval_freq=150, eval_episodes=1,
+        run_flags=["--verbose", "0", "--no-progress"],
+    )  # fmt: skip
+
+
+def test_flow_value_reads_back_as_the_value() -> None:
+    for value in (1, 0.3, 1e-4, "paper", None, True, [0, 1, 1, 2], {"net_arch": [16, 16], "a": {"b": 1}}):
+        assert yaml.safe_load(flow_value(value)) == value
+
+
+def test_two_cell_sweep_on_embedded_ray_writes_rows_and_folders_and_resumes(local_ray, tmp_path) -> None:
+    cells = _cells()
+    rows = run_sweep(cells, tmp_path, command="test sweep", progress=False)
+    assert [row["cell"] for row in rows] == [f"{LINEAR}-sac-seed0", f"{LINEAR}-sac-dpc-seed0"]
+    assert all(row["status"] == "done" and row["attempt"] == 1 for row in rows)
+    assert all(row["pid"] != os.getpid() for row in rows)  # ran in Ray's workers, not here
+    grid = json.loads((tmp_path / GRID_FILE).read_text())
+    assert grid["command"] == "test sweep" and [cell["cell_id"] for cell in grid["cells"]] == [row["cell"] for row in rows]
+    for row in rows:
+        assert json.loads((tmp_path / "rows" / f"{row['cell']}.json").read_text()) == row
+        run = tmp_path / row["run"]
+        assert run.name == f"{LINEAR}_1" and run.parent.name == row["algo"]
+        # exactly a python -m sb3_dpc.run run: the zoo's folder and the command line
+        for name in (f"{LINEAR}.zip", "evaluations.npz", "timing.json", f"{LINEAR}/args.yml", f"{LINEAR}/config.yml"):
+            assert (run / name).exists(), name
+        assert (run / LINEAR / "command.txt").read_text().strip() == row["command"]
+        assert row["command"].startswith(f"python -m sb3_dpc.run --env {LINEAR} --algo {row['algo']} --preset cpu -n 300")
+        evaluations = np.load(run / "evaluations.npz")
+        assert row["timesteps"] == [150, 300] == list(evaluations["timesteps"])
+        assert row["final_deployed_return"] == pytest.approx(float(evaluations["results"][-1].mean()))
+        config = yaml.safe_load((run / LINEAR / "config.yml").read_text())
+        assert config["gradient_steps"] == 1 and config["policy_kwargs"] == {"net_arch": [16, 16]}
+    dpc_config = yaml.safe_load((tmp_path / rows[1]["run"] / LINEAR / "config.yml").read_text())
+    assert dpc_config["world_model_kwargs"]["ensemble_size"] == 2  # the per-algo params reach sac-dpc only
+    markers = {row["cell"]: (tmp_path / "cells" / row["cell"] / COMPLETE_FILE).stat().st_mtime_ns for row in rows}
+    again = run_sweep(cells, tmp_path, command="test sweep", progress=False)
+    assert again == rows
+    assert {row["cell"]: (tmp_path / "cells" / row["cell"] / COMPLETE_FILE).stat().st_mtime_ns for row in again} == markers
+    assert not list(tmp_path.glob("cells/*/logs/*/*_2"))
+    log = (tmp_path / "sweep.log").read_text()
+    assert log.count("skip ") == 2 and log.count("done ") == 2
+    with pytest.raises(ValueError, match="holds another grid"):
+        run_sweep(_cells(seeds=(1,)), tmp_path, progress=False)
+
+
+def test_failed_cell_is_reported_and_the_other_completes(local_ray, tmp_path) -> None:
+    good = _cells(algos=("sac",))
+    bad = [Cell(f"{LINEAR}-sac-bad", "train", {"argv": [*good[0].spec["argv"], "--env-kwargs", "no_such_kwarg:1"]})]
+    rows = run_sweep(good + bad, tmp_path, retries=1, progress=False)
+    done, failed = rows
+    assert done["status"] == "done" and (tmp_path / "cells" / done["cell"] / COMPLETE_FILE).exists()
+    assert failed["status"] == "failed" and failed["attempt"] == 2  # re-run once by retries=1
+    assert failed["error"].startswith("TypeError") and "no_such_kwarg" in failed["error"]
+    assert not (tmp_path / "cells" / failed["cell"] / COMPLETE_FILE).exists()
+    assert "no_such_kwarg" in (tmp_path / "cells" / failed["cell"] / "cell.log").read_text()  # the traceback
+    log = (tmp_path / "sweep.log").read_text()
+    assert "retrying" in log and f"FAILED {failed['cell']}: TypeError" in log
+    # a re-run skips the finished cell and tries the failed one again
+    rows = run_sweep(good + bad, tmp_path, progress=False)
+    assert rows[1]["status"] == "failed" and (tmp_path / "sweep.log").read_text().count(f"skip {done['cell']}") == 1
+
+
+def test_in_process_sweep_lines_when_not_on_a_tty(tmp_path, capsys) -> None:
+    (cell,) = _cells(algos=("sac",))
+    (row,) = run_sweep([cell], tmp_path, workers=1)
+    assert row["status"] == "done" and row["pid"] == os.getpid()
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].startswith(f"[1/1] done {LINEAR}-sac-seed0 (final deployed return ")
+    assert err[-1] == "sweep: 1 done, 0 failed of 1 cells"
+
+
+def test_sweep_cli_refuses_bad_input_in_one_line(tmp_path, capsys) -> None:
+    for argv, message in (
+        (["train", "--algo", "sac-dpcc", "--env", "Linear"], "unknown algo 'sac-dpcc'. Did you mean sac-dpc"),
+        (["train", "--env", "Linear", "-params", "no_such_key:1"], "no_such_key"),
+        (["train", "--env", "Linear", "--vary", "gradient_steps:5"], "--vary expects key:[v1, v2, ...]"),
+        (["train", "--env", "Linear", "--seeds", "0", "0"], "seeds must be distinct"),
+        (["model-error", "--task", "Linear", "--seeds", "0"], "--seeds must be >= 1"),
+    ):
+        with pytest.raises(SystemExit) as exit_:
+            sweep_main([*argv, "--out", str(tmp_path / "out")])
+        assert exit_.value.code == 2
+        err = capsys.readouterr().err
+        assert err.startswith("sb3_dpc.sweep: error:") and message in err and err.count("\n") == 1
+    assert not (tmp_path / "out").exists()
+
+
+def test_vary_makes_a_grid_dimension() -> None:
+    cells = train_cells(["Linear"], ["sac"], [0, 1], vary_params={"gradient_steps": [1, 2]}, preset="cpu", n_timesteps=300)
+    assert [cell.cell_id for cell in cells] == [
+        f"{LINEAR}-sac-seed0-gradient_steps=1", f"{LINEAR}-sac-seed1-gradient_steps=1",
+        f"{LINEAR}-sac-seed0-gradient_steps=2", f"{LINEAR}-sac-seed1-gradient_steps=2",
+    ]  # fmt: skip
+    assert cells[2].spec["argv"][-4:] == ["-params", "gradient_steps:2", "--seed", "0"]
+
+
+def test_model_error_cell_is_the_benchmark_at_one_seed(tmp_path) -> None:
+    benchmark = {
+        "n_steps": [200], "horizons": [1, 2], "models": ["naive"], "n_starts": 5, "mc_samples": 5, "eval_steps": 200,
+        "episode_length": 50, "n_rollouts": 4,
+        "model_kwargs": {"naive": {"ensemble_size": 2, "n_elites": 1, "hidden_sizes": [16, 16], "weight_decays": [0, 0, 0],
+                                   "max_epochs": 2}},
+    }  # fmt: skip
+    cells = model_error_cells(["Linear"], ["paper"], [0, 1], benchmark)
+    rows = run_sweep(cells, tmp_path, workers=1, progress=False)
+    assert [row["cell"] for row in rows] == ["Linear-paper-seed0", "Linear-paper-seed1"]
+    direct = run_benchmark(["Linear"], ["paper"], seeds=[1], progress=False, **benchmark)
+    assert [r["mse"] for r in rows[1]["rows"]] == [r["mse"] for r in direct]
+    assert {r["seed"] for r in rows[0]["rows"]} == {0} and len(rows[0]["rows"]) == 2
+    (report,) = write_report(tmp_path, reps=100, command="report")
+    assert report.name == "model_error.md" and "| naive | 200 (1) |" in report.read_text()
+
+
+def _synthetic_sweep(folder, finals: dict[str, list[float]]) -> None:
+    """A sweep folder of rows only: one task, each algo's seeds with the given final returns."""
+    cells, rows = [], []
+    for algo, values in finals.items():
+        for seed, value in enumerate(values):
+            cell_id = f"T-{algo}-seed{seed}"
+            cells.append({"cell_id": cell_id})
+            rows.append({
+                "cell": cell_id, "kind": "train", "env": "T", "algo": algo, "seed": seed, "variant": "", "status": "done",
+                "timesteps": [100, 200], "deployed_return": [value / 2, value], "final_deployed_return": value,
+                "timing": {"wall_seconds": 2.0, "n_timesteps": 200},
+            })  # fmt: skip
+    rows.append(
+        {"cell": "T-sac-seed9", "kind": "train", "env": "T", "algo": "sac", "seed": 9, "status": "failed", "error": "E"}
+    )
+    (folder / "rows").mkdir(parents=True)
+    (folder / GRID_FILE).write_text(json.dumps({"command": "python -m sb3_dpc.sweep train ...", "cells": cells}))
+    for row in rows:
+        (folder / "rows" / f"{row['cell']}.json").write_text(json.dumps(row))
+
+
+def test_rliable_aggregation_of_synthetic_rows_gives_the_known_iqm(tmp_path) -> None:
+    # IQM = mean of the middle half: 8 seeds 0..7 -> mean(2, 3, 4, 5) = 3.5; with an outlier 1000 -> mean(2..5) still
+    finals = {
+        "sac-dpc": [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 1000.0],
+        "sac-mbpo": [-8.0, -7.0, -6.0, -5.0, -4.0, -3.0, -2.0, -1.0],
+        "sac-mbpo-oracle": [10.0, 11.0, 12.0, 13.0, 14.0, 15.0, 16.0, 17.0],
+    }
+    _synthetic_sweep(tmp_path, finals)
+    groups, left_out = aggregate.group_rows(read_rows(tmp_path))
+    assert [row["cell"] for row in left_out] == ["T-sac-seed9"] and left_out[0]["left_out"] == "failed: E"
+    (group,) = groups
+    iqm = aggregate.iqm_estimates(aggregate.final_scores(group), reps=500)
+    assert iqm["sac-dpc"][0] == pytest.approx(3.5)
+    assert iqm["sac-mbpo"][0] == pytest.approx(-4.5) and iqm["sac-mbpo-oracle"][0] == pytest.approx(13.5)
+    for point, low, high in iqm.values():
+        assert low <= point <= high
+    curves = aggregate.learning_curves(group, reps=200)
+    assert list(curves.timesteps) == [100, 200] and curves.iqm["sac-dpc"] == pytest.approx([1.75, 3.5])
+    written = write_report(tmp_path, reps=500, command="python -m sb3_dpc.report X")
+    assert {path.name for path in written} == {"learning_curves.png", "performance_profiles.png", "report.json", "report.md"}
+    report = json.loads((tmp_path / "report" / "report.json").read_text())
+    (entry,) = report["groups"]
+    assert {a["algo"]: a["iqm"] for a in entry["algos"]} == pytest.approx(
+        {"sac-dpc": 3.5, "sac-mbpo": -4.5, "sac-mbpo-oracle": 13.5}
+    )
+    assert {a["algo"]: a["ms_per_env_step"] for a in entry["algos"]} == pytest.approx({a: 10.0 for a in finals})
+    improvement = {(p["x"], p["y"]): p["probability"] for p in entry["probability_of_improvement"]}
+    # sac-dpc beats every sac-mbpo run; it beats the oracle only with its outlier: 8 of 64 pairs
+    assert improvement == pytest.approx({("sac-dpc", "sac-mbpo"): 1.0, ("sac-dpc", "sac-mbpo-oracle"): 8 / 64})
+    text = (tmp_path / "report" / "report.md").read_text()
+    assert "| sac-dpc | 8 | 200 | 3.50 [" in text and "- T-sac-seed9: failed: E" in text
+    assert text.startswith("Sweep: `python -m sb3_dpc.sweep train ...`")
