@@ -5,14 +5,15 @@ for sac-dpc, sac-mbpo, sac-mbpo-oracle and sac on a confounded task with reward 
     python benchmarks/policy_demo.py --task HalfCheetah --algos sac-dpc sac-mbpo sac-mbpo-oracle sac --seeds 0 1 2 \\
         --preset cpu --env-kwargs reward_confounding:0.3 --out results/policy
 
-Resumable: each finished run is appended to ``<out>/summary.json`` (rows ``{"task", "algo", "seed", "timesteps",
-"deployed_return"}``, one per evaluation point) and (task, algo, seed) already there are skipped, so the sweep can
-be split over several sittings or processes (the file is updated under a lock). Then ``learning_curves.csv``,
-``learning_curves.png`` and ``timing.md`` (wall clock per env step and its split) are rebuilt from all runs.
+The grid runs through ``python -m sb3_dpc.sweep``'s runner (:func:`sb3_dpc.experiments.run_sweep`, Ray tasks one
+CPU each; ``--workers 1``: in this process) in the sweep folder ``--log-folder``, resumable: finished runs are
+skipped. Then ``summary.json`` (rows ``{"task", "algo", "seed", "timesteps", "deployed_return"}``, one per evaluation
+point) and ``timing.json`` are rewritten from the sweep's rows, and ``learning_curves.csv``,
+``learning_curves.png``, ``timing.md`` (wall clock per env step and its split) and the rliable report in
+``<out>/rliable/`` (``report.md``, ``report.json``, figures; :mod:`sb3_dpc.experiments.report`) are rebuilt.
 """
 
 import argparse
-import fcntl
 import json
 import shlex
 import sys
@@ -24,19 +25,10 @@ import numpy as np
 import torch as th
 from matplotlib.figure import Figure
 
+from sb3_dpc.experiments import run_sweep, train_cells
+from sb3_dpc.experiments.report import write_report
 from sb3_dpc.hyperparams import allowed_keys
-from sb3_dpc.run import train
 from sb3_dpc.utils import atomic_write_json, atomic_write_text, parse_key_values
-
-
-def _locked_update(path: Path, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Append ``rows`` to the JSON list at ``path`` under an exclusive lock; returns the whole list."""
-    with open(path.with_suffix(".lock"), "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        existing = json.loads(path.read_text()) if path.exists() else []
-        existing += rows
-        atomic_write_json(path, existing)
-    return existing
 
 
 def _read(path: Path) -> list[dict[str, Any]]:
@@ -101,7 +93,8 @@ def main() -> int:
     parser.add_argument("--eval-episodes", type=int, default=None)
     parser.add_argument("--env-kwargs", nargs="*", default=["reward_confounding:0.3"])
     parser.add_argument("-params", "--hyperparams", dest="params", nargs="*", default=[], help="overrides for every algo")
-    parser.add_argument("--log-folder", default="logs/policy_demo")
+    parser.add_argument("--log-folder", default=None, help="the sweep folder (default logs/policy_demo/<task>)")
+    parser.add_argument("--workers", type=int, default=None, help="runs at a time (default: all cores; 1: no Ray)")
     parser.add_argument("--out", default="results/policy")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--report-only", action="store_true", help="rebuild the CSV / PNG / timing from summary.json")
@@ -111,38 +104,26 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     command = "python benchmarks/policy_demo.py " + shlex.join(sys.argv[1:])
     if not args.report_only:
+        sweep = args.log_folder or f"logs/policy_demo/{args.task}"
         env_kwargs = parse_key_values(args.env_kwargs, "--env-kwargs")
         overrides = parse_key_values(args.params, "-params")
-        for seed in args.seeds:
-            for algo in args.algos:
-                done = {(r["task"], r["algo"], r["seed"]) for r in _read(out / "summary.json")}
-                if (args.task, algo, seed) in done:
-                    print(f"skip {args.task} {algo} seed {seed}: already in summary.json")
-                    continue
-                # Model-based keys (world_model_kwargs, rollout_*, ...) only go to the algorithms that take them.
-                params = {k: v for k, v in overrides.items() if k in allowed_keys(algo)}
-                folder = train(
-                    args.task,
-                    algo,
-                    seed=seed,
-                    log_folder=args.log_folder,
-                    preset=args.preset,
-                    params=params,
-                    env_kwargs=env_kwargs,
-                    n_timesteps=args.n_timesteps,
-                    eval_freq=args.eval_freq,
-                    eval_episodes=args.eval_episodes,
-                    command=command,
-                )
-                evaluations = np.load(folder / "evaluations.npz")
-                rows = [
-                    {"task": args.task, "algo": algo, "seed": seed, "timesteps": int(t), "deployed_return": float(r.mean())}
-                    for t, r in zip(evaluations["timesteps"], evaluations["results"], strict=True)
-                ]
-                timing = json.loads((folder / "timing.json").read_text())
-                _locked_update(out / "timing.json", [{"task": args.task, "algo": algo, "seed": seed, **timing}])
-                _locked_update(out / "summary.json", rows)
-                print(f"{args.task} {algo} seed {seed}: final deployed return {rows[-1]['deployed_return']:.1f} ({folder})")
+        # Model-based keys (world_model_kwargs, rollout_*, ...) only go to the algorithms that take them.
+        algo_params = {algo: {k: v for k, v in overrides.items() if k in allowed_keys(algo)} for algo in args.algos}
+        cells = train_cells(
+            [args.task], args.algos, args.seeds, env_kwargs=env_kwargs, algo_params=algo_params, preset=args.preset,
+            n_timesteps=args.n_timesteps, eval_freq=args.eval_freq, eval_episodes=args.eval_episodes, threads=args.threads,
+        )  # fmt: skip
+        rows = [row for row in run_sweep(cells, sweep, workers=args.workers, command=command) if row["status"] == "done"]
+        summary = [
+            {"task": args.task, "algo": row["algo"], "seed": row["seed"], "timesteps": step, "deployed_return": value}
+            for row in rows
+            for step, value in zip(row["timesteps"], row["deployed_return"], strict=True)
+        ]
+        timing = [{"task": args.task, "algo": r["algo"], "seed": r["seed"], **r["timing"]} for r in rows]
+        for name, new in (("summary.json", summary), ("timing.json", timing)):  # other tasks' rows stay
+            atomic_write_json(out / name, [r for r in _read(out / name) if r["task"] != args.task] + new)
+        rliable_out = str(out / "rliable")
+        write_report(sweep, rliable_out, command="python -m sb3_dpc.report " + shlex.join([sweep, "--out", rliable_out]))
     write_reports(out, command)
     return 0
 
