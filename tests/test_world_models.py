@@ -284,6 +284,28 @@ def test_bridge_beats_adjustment_when_the_proxies_are_noisy() -> None:
     assert bridge_error < 0.7 * adjusted_error
 
 
+def test_bridge_warm_start_regresses_first_then_uses_the_moment_loss(
+    tiny_data: Transitions, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import sb3_dpc.world_models.bridge as bridge_module
+
+    calls = []
+    original = bridge_module.mmr_loss
+    monkeypatch.setattr(bridge_module, "mmr_loss", lambda *args, **kwargs: calls.append(1) or original(*args, **kwargs))
+    model = tiny_model("bridge", warm_start_steps=4, batch_size=64)
+    model.fit(tiny_data, max_gradient_steps=3)  # three regression steps
+    assert model.gradient_steps_done == 3
+    held_out_calls = len(calls)  # only the held-out U-statistic (before the fit and after its one epoch)
+    assert held_out_calls == 2
+    model.fit(tiny_data, max_gradient_steps=3)  # one more regression step, then two moment-loss steps
+    assert model.gradient_steps_done == 6
+    assert len(calls) == 2 * held_out_calls + 2
+    model.save(tmp_path / "bridge.pt")
+    assert WorldModel.load(tmp_path / "bridge.pt").gradient_steps_done == 6
+    with pytest.raises(ValueError, match="warm_start_steps must be >= 0"):
+        tiny_model("bridge", warm_start_steps=-1)
+
+
 def test_proxy_samplers_draw_from_the_right_rows() -> None:
     obs = th.arange(100, dtype=th.float32)[:, None]
     proxy_w = obs * 10.0

@@ -261,6 +261,10 @@ class WorldModel(ABC):
     def _holdout_loss(self, holdout: TensorDict) -> th.Tensor:
         """(E,) held-out loss of every member (lower is better), under ``th.no_grad``."""
 
+    def _warming_up(self) -> bool:
+        """True while the fit is in a warm-start phase, during which patience does not count (default: never)."""
+        return False
+
     def _finish_fit(self, holdout: TensorDict) -> None:  # noqa: B027 (an optional hook)
         """Hook after the snapshots of the best members are restored and the elites chosen."""
 
@@ -352,7 +356,7 @@ class WorldModel(ABC):
                 best_loss = th.where(improved, holdout_loss, best_loss)
                 for param, saved in zip(self.network.parameters(), snapshot, strict=True):
                     saved[improved] = param.detach()[improved]
-            epochs_since_improvement = 0 if bool(improved.any()) else epochs_since_improvement + 1
+            epochs_since_improvement = 0 if bool(improved.any()) or self._warming_up() else epochs_since_improvement + 1
             if epochs_since_improvement >= self.patience:
                 break
             if max_gradient_steps is not None and gradient_steps >= max_gradient_steps:

@@ -58,6 +58,10 @@ class BridgeWorldModel(WorldModel):
     :param proxy_sampler_kwargs: constructor arguments of the proxy sampler
     :param discrete_action: the action takes a few discrete values (e.g. a 0/1 treatment): its kernel block is
         the delta 1{a = a'} instead of an RBF, whose median bandwidth on two values is 0 or the whole gap
+    :param warm_start_steps: the model's first gradient steps (counted over all its fits) minimise the squared
+        error of h(s, a, w) against y, the (s, a, w) regression, before the moment loss takes over (patience does not
+        count during them). That regression is itself a bridge when W pins down U, and a start from which the moment
+        loss only corrects what W misses
     :param holdout_ratio: held-out fraction
     :param max_holdout: cap on held-out rows
     :param patience: epochs without improvement before stopping
@@ -89,6 +93,7 @@ class BridgeWorldModel(WorldModel):
         proxy_sampler: str = "marginal",
         proxy_sampler_kwargs: dict[str, Any] | None = None,
         discrete_action: bool = False,
+        warm_start_steps: int = 0,
         holdout_ratio: float = 0.2,
         max_holdout: int = 5000,
         patience: int = 5,
@@ -129,6 +134,8 @@ class BridgeWorldModel(WorldModel):
             raise ValueError(f"bandwidth_multiplier must be > 0, got {bandwidth_multiplier}")
         if n_proxy_samples < 1:
             raise ValueError(f"n_proxy_samples must be >= 1, got {n_proxy_samples}")
+        if warm_start_steps < 0:
+            raise ValueError(f"warm_start_steps must be >= 0, got {warm_start_steps}")
         self.proxy_w_dim = proxy_w_dim
         self.proxy_z_dim = proxy_z_dim
         self.statistic = statistic
@@ -137,6 +144,8 @@ class BridgeWorldModel(WorldModel):
         self.proxy_sampler = proxy_sampler
         self.proxy_sampler_kwargs = proxy_sampler_kwargs
         self.discrete_action = discrete_action
+        self.warm_start_steps = warm_start_steps
+        self.gradient_steps_done = 0
         self.proxy_w_sampler = make_proxy_sampler(proxy_sampler, **(proxy_sampler_kwargs or {}))
         self._setup_model()
         self.residual_var = th.ones(ensemble_size, self.output_dim, device=self.device)
@@ -212,12 +221,19 @@ class BridgeWorldModel(WorldModel):
         return train, holdout
 
     def _training_loss(self, train: TensorDict, rows: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        with th.no_grad():
-            kernel = self._kernel(train["instruments"][rows])
         residuals = train["targets"][rows] - self.network(train["inputs"][rows])
-        # seed eq. 9 + eq. 24 per member (U- or V-statistic), plus the l2 term
-        member_losses = mmr_loss(residuals, kernel, self.statistic)
+        if self._warming_up():
+            member_losses = (residuals**2).mean(dim=(1, 2))  # the warm start: the (s, a, w) regression
+        else:
+            with th.no_grad():
+                kernel = self._kernel(train["instruments"][rows])
+            # seed eq. 9 + eq. 24 per member (U- or V-statistic), plus the l2 term
+            member_losses = mmr_loss(residuals, kernel, self.statistic)
+        self.gradient_steps_done += 1
         return member_losses.sum() + self.network.weight_decay_loss(), member_losses
+
+    def _warming_up(self) -> bool:
+        return self.gradient_steps_done < self.warm_start_steps
 
     def _holdout_residuals(self, holdout: TensorDict) -> th.Tensor:
         """(E, chunks, chunk_size, ds + 1) standardised held-out residuals of every member."""
@@ -291,8 +307,13 @@ class BridgeWorldModel(WorldModel):
         return out[..., : self.obs_dim], out[..., self.obs_dim]
 
     def _extra_state(self) -> dict[str, Any]:
-        return {"residual_var": self.residual_var, "proxy_w_sampler": self.proxy_w_sampler.tensors}
+        return {
+            "residual_var": self.residual_var,
+            "proxy_w_sampler": self.proxy_w_sampler.tensors,
+            "gradient_steps_done": th.tensor(self.gradient_steps_done),
+        }
 
     def _load_extra_state(self, state: dict[str, Any]) -> None:
         self.residual_var = state["residual_var"].to(self.device)
+        self.gradient_steps_done = int(state.get("gradient_steps_done", 0))  # 0 for models saved before it existed
         self.proxy_w_sampler.tensors = {key: value.to(self.device) for key, value in state["proxy_w_sampler"].items()}
