@@ -15,18 +15,8 @@ from typing import Any
 
 import torch as th
 
-from sb3_dpc.model_error import run_benchmark
+from sb3_dpc.model_error import CPU_MODEL_KWARGS, run_benchmark
 from sb3_dpc.utils import atomic_write_json
-
-#: the CPU scale of the model-error tables (results/README.md)
-CPU_MODEL_KWARGS: dict[str, Any] = {
-    "ensemble_size": 5,
-    "n_elites": 3,
-    "hidden_sizes": [200, 200, 200],
-    "weight_decays": [2.5e-5, 5e-5, 7.5e-5, 1e-4],
-    "max_gradient_steps": 1500,
-    "patience": 10,
-}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -36,6 +36,15 @@ from sb3_dpc.utils import atomic_write_json, atomic_write_text, parse_key_values
 from sb3_dpc.world_models import make_world_model
 
 MODELS: tuple[str, ...] = ("naive", "adjusted", "dpc", "oracle")
+#: the CPU scale of the model-error results (results/README.md): MBPO's ensemble, smaller and capped
+CPU_MODEL_KWARGS: dict[str, Any] = {
+    "ensemble_size": 5,
+    "n_elites": 3,
+    "hidden_sizes": [200, 200, 200],
+    "weight_decays": [2.5e-5, 5e-5, 7.5e-5, 1e-4],
+    "max_gradient_steps": 1500,
+    "patience": 10,
+}
 _HAS_HEALTH_TERMINATION = ("Hopper", "Walker2d", "Ant")
 
 
