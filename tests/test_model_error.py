@@ -100,7 +100,8 @@ def test_model_error_cli_writes_rows_and_table(tmp_path) -> None:
     argv = [
         "--task", "Linear", "--n-steps", "300", "600", "--horizons", "1", "3", "--seeds", "1",
         "--models", "naive", "adjusted", "dpc", "oracle", "--model-kwargs", "ensemble_size:2", "n_elites:1",
-        "hidden_sizes:[16,16]", "weight_decays:[0,0,0]", "max_epochs:3", "--n-starts", "10", "--mc-samples", "5", "--eval-steps", "300",
+        "hidden_sizes:[16,16]", "weight_decays:[0,0,0]", "max_epochs:3", "--n-starts", "10", "--mc-samples", "5",
+        "--eval-steps", "300",
         "--json", str(out_json), "--markdown", str(out_md), "--no-progress", "--threads", "1",
     ]  # fmt: skip
     assert model_error.main(argv) == 0
