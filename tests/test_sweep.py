@@ -209,3 +209,30 @@ def test_rliable_aggregation_of_synthetic_rows_gives_the_known_iqm(tmp_path) -> 
     text = (tmp_path / "report" / "report.md").read_text()
     assert "| sac-dpc | 8 | 200 | 3.50 [" in text and "- T-sac-seed9: failed: E" in text
     assert text.startswith("Sweep: `python -m sb3_dpc.sweep train ...`")
+
+
+def test_progress_bar_on_a_terminal(tmp_path) -> None:
+    import pty
+    import subprocess
+    import sys
+
+    master, slave = pty.openpty()
+    argv = ["train", "--env", "Linear", "--algo", "sac", "-n", "200", "--eval-freq", "100", "--eval-episodes", "1",
+            "--preset", "cpu", "--verbose", "0", "-params", "learning_starts:100", "batch_size:32",
+            "--workers", "1", "--out", str(tmp_path / "sweep")]  # fmt: skip
+    env = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
+    process = subprocess.Popen([sys.executable, "-m", "sb3_dpc.sweep", *argv], stdout=slave, stderr=slave, env=env)
+    os.close(slave)
+    output = b""
+    while True:
+        try:
+            chunk = os.read(master, 4096)
+        except OSError:  # the child closed the terminal
+            break
+        if not chunk:
+            break
+        output += chunk
+    assert process.wait() == 0
+    text = output.decode(errors="replace")
+    assert "sweep: 100%" in text and "1/1" in text and "done 1, running 0, failed 0" in text
+    assert f"[1/1] done {LINEAR}-sac-seed0" in text

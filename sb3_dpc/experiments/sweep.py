@@ -15,6 +15,7 @@ failed cell that many more times.
 
 import json
 import os
+import shutil
 import sys
 import time
 from collections.abc import Callable, Generator, Sequence
@@ -92,7 +93,8 @@ class SweepProgress:
         self._log = open(log_path, "a", buffering=1)
         self._bar = None
         if enabled and self.stream.isatty():
-            self._bar = tqdm(total=total, desc="sweep", unit="cell", file=self.stream)
+            size = shutil.get_terminal_size()  # 80 x 24 where the terminal reports no size (tqdm would hide its bar)
+            self._bar = tqdm(total=total, desc="sweep", unit="cell", file=self.stream, ncols=size.columns, nrows=size.lines)
         self._lines = enabled and self._bar is None
 
     def _write(self, line: str, show: bool) -> None:
