@@ -236,3 +236,23 @@ def test_progress_bar_on_a_terminal(tmp_path) -> None:
     text = output.decode(errors="replace")
     assert "sweep: 100%" in text and "1/1" in text and "done 1, running 0, failed 0" in text
     assert f"[1/1] done {LINEAR}-sac-seed0" in text
+
+
+def test_interrupted_cell_restarts_from_a_clean_folder(tmp_path) -> None:
+    (cell,) = _cells(algos=("sac",))
+    folder = tmp_path / "cells" / cell.cell_id
+    partial = folder / "logs" / "sac" / f"{LINEAR}_1"
+    (partial / LINEAR).mkdir(parents=True)  # what a run killed mid-way leaves: a run folder, no complete.json
+    (partial / LINEAR / "args.yml").write_text("seed: 0\n")
+    (row,) = run_sweep([cell], tmp_path, workers=1, progress=False)
+    assert row["status"] == "done" and row["run"] == f"cells/{cell.cell_id}/logs/sac/{LINEAR}_1"
+    assert sorted(path.name for path in (folder / "logs" / "sac").iterdir()) == [f"{LINEAR}_1"]  # no _2 beside it
+    assert (partial / f"{LINEAR}.zip").exists() and (folder / COMPLETE_FILE).exists()
+
+
+def test_sweep_cli_exit_status_1_when_a_cell_failed(tmp_path, capsys) -> None:
+    argv = ["train", "--env", "Linear", "--algo", "sac", "-n", "200", "--preset", "cpu", "--env-kwargs", "no_such_kwarg:1",
+            "--workers", "1", "--no-progress", "--out", str(tmp_path)]  # fmt: skip
+    assert sweep_main(argv) == 1
+    out = capsys.readouterr().out
+    assert out.startswith("0 of 1 cells done") and f"failed: {LINEAR}-sac-seed0: TypeError" in out
