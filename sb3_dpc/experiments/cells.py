@@ -142,8 +142,8 @@ def execute_cell(cell: Cell, sweep_folder: str | os.PathLike[str], attempt: int 
         **cell.labels,
         "host": os.uname().nodename,
         "pid": os.getpid(),
+        "attempt": attempt,
     }
-    row["attempt"] = attempt
     start = time.perf_counter()
     with open(folder / LOG_FILE, "w", buffering=1) as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
         try:

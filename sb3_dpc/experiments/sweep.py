@@ -141,7 +141,7 @@ class SweepProgress:
         self._log.close()
 
 
-def _in_process(queue: list[tuple[Cell, int]], folder: Path, workers: int, on_start: Callable[[Cell, int], None]) -> Runner:
+def _in_process(queue: list[tuple[Cell, int]], folder: Path, on_start: Callable[[Cell, int], None]) -> Runner:
     """Run the queued cells one after the other in this process; a ``True`` sent back re-queues the last cell."""
     while queue:
         cell, attempt = queue.pop(0)
@@ -233,7 +233,7 @@ def run_sweep(
             slots, started = _start_ray(address, workers or os.cpu_count() or 1)
             runner = _on_ray(todo, folder, min(workers or slots, slots), monitor.started)
         else:
-            runner = _in_process(todo, folder, 1, monitor.started)
+            runner = _in_process(todo, folder, monitor.started)
         retry: bool | None = None
         while True:
             try:
