@@ -174,14 +174,14 @@ def test_bridge_beats_naive_under_confounding(confounded_fits: tuple[Transitions
     naive_obs_error, naive_reward_error = interventional_errors(*naive.predict(obs, action), obs, action)
     bridge_obs_error, bridge_reward_error = interventional_errors(*bridge.predict(obs, action), obs, action)
     # the naive model learns E[s'|s,a], biased by c E[ΣU | a], which grows with Σa (measured MSE ≈ 0.64); the
-    # bridge removes most of it (measured ≈ 0.09; what remains is the bias from W = tanh(U) + 0.2U² not being
+    # bridge (default warm start) removes most of it (measured ≈ 0.09; what remains is the bias from W = tanh(U) + 0.2U² not being
     # injective for U < -1.1, so no exact bridge exists, plus the Monte-Carlo error of the w integral)
     assert naive_obs_error > 0.4
     assert bridge_obs_error < 0.5 * naive_obs_error
     assert bridge_obs_error < 0.2
-    # reward: confounded by 0.5 ΣU (naive measured ≈ 0.17, bridge ≈ 0.08)
+    # reward: confounded by 0.5 ΣU (naive measured ≈ 0.17, bridge ≈ 0.03; ≈ 0.08 without the warm start)
     assert bridge_reward_error < 0.7 * naive_reward_error
-    # the slopes of s' on a: naive off B by up to ≈ 1.06 (the reflex term), bridge measured ≈ 0.32
+    # the slopes of s' on a: naive off B by up to ≈ 1.06 (the reflex term), bridge measured ≈ 0.23
     assert action_slope_error(bridge.predict(obs, action)[0], obs, action) < 0.5 * action_slope_error(
         naive.predict(obs, action)[0], obs, action
     )
@@ -195,9 +195,9 @@ def test_bridge_recovers_the_closed_form_with_an_injective_proxy() -> None:
     obs, action = query_points()
     next_obs, reward = bridge.predict(obs, action)
     obs_error, reward_error = interventional_errors(next_obs, reward, obs, action)
-    # measured ≈ 0.025 (of which ≈ 0.01 is the Monte-Carlo error of 2 elites x 64 w draws with Var ΣU = 2)
-    # against ≈ 0.64 for the naive model; reward ≈ 0.05 (naive ≈ 0.17); slopes of s' on a within ≈ 0.17 of B
-    # (naive ≈ 1.06). Patience 5 stops this small fit early: 400 epochs reach ≈ 0.01 / 0.01 / 0.12
+    # measured ≈ 0.016 (of which ≈ 0.01 is the Monte-Carlo error of 2 elites x 64 w draws with Var ΣU = 2)
+    # against ≈ 0.64 for the naive model; reward ≈ 0.005 (naive ≈ 0.17); slopes of s' on a within ≈ 0.035 of B
+    # (naive ≈ 1.06); without the warm start ≈ 0.025 / 0.05 / 0.17
     assert obs_error < 0.08
     assert reward_error < 0.1
     assert action_slope_error(next_obs, obs, action) < 0.3
@@ -212,7 +212,7 @@ def test_models_agree_without_confounding() -> None:
     obs, action = query_points()
     naive_prediction, bridge_prediction = naive.predict(obs, action), bridge.predict(obs, action)
     # κ = 0: E[s'|s,a] is the interventional mean, so both are unbiased; measured naive ≈ 0.006 / 0.03 (reward),
-    # bridge ≈ 0.02 / 0.07 (the MMR fit is less efficient than least squares, plus Monte-Carlo error), apart
+    # bridge ≈ 0.02 / 0.005 (0.02 / 0.07 without the warm start; the MMR fit is less efficient than least squares, plus Monte-Carlo error), apart
     # ≈ 0.025 / 0.03
     for prediction in (naive_prediction, bridge_prediction):
         obs_error, reward_error = interventional_errors(*prediction, obs, action)
@@ -280,7 +280,8 @@ def test_bridge_beats_adjustment_when_the_proxies_are_noisy() -> None:
     obs, action = query_points()
     adjusted_error = interventional_errors(*adjusted.predict(obs, action), obs, action)[0]
     bridge_error = interventional_errors(*bridge.predict(obs, action), obs, action)[0]
-    # measured (proxy noise 0.5 on Z and W): adjusted ≈ 0.33, bridge ≈ 0.17 (naive ≈ 0.64 at noise 0.05)
+    # measured (proxy noise 0.5 on Z and W): adjusted ≈ 0.33, bridge ≈ 0.15 (0.17 without the warm start; naive
+    # ≈ 0.64 at noise 0.05)
     assert bridge_error < 0.7 * adjusted_error
 
 

@@ -61,7 +61,8 @@ class BridgeWorldModel(WorldModel):
     :param warm_start_steps: the model's first gradient steps (counted over all its fits) minimise the squared
         error of h(s, a, w) against y, the (s, a, w) regression, before the moment loss takes over (patience does not
         count during them). That regression is itself a bridge when W pins down U, and a start from which the moment
-        loss only corrects what W misses
+        loss only corrects what W misses. The default 500 beat 0 (and matched 1000) on HalfCheetah, Hopper and the
+        analytic env at proxy noise 0.05 and 0.5, for the state and the reward (``results/model_error/warm_start.md``)
     :param holdout_ratio: held-out fraction
     :param max_holdout: cap on held-out rows
     :param patience: epochs without improvement before stopping
@@ -93,7 +94,7 @@ class BridgeWorldModel(WorldModel):
         proxy_sampler: str = "marginal",
         proxy_sampler_kwargs: dict[str, Any] | None = None,
         discrete_action: bool = False,
-        warm_start_steps: int = 0,
+        warm_start_steps: int = 500,
         holdout_ratio: float = 0.2,
         max_holdout: int = 5000,
         patience: int = 5,
