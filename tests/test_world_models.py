@@ -174,8 +174,9 @@ def test_bridge_beats_naive_under_confounding(confounded_fits: tuple[Transitions
     naive_obs_error, naive_reward_error = interventional_errors(*naive.predict(obs, action), obs, action)
     bridge_obs_error, bridge_reward_error = interventional_errors(*bridge.predict(obs, action), obs, action)
     # the naive model learns E[s'|s,a], biased by c E[ΣU | a], which grows with Σa (measured MSE ≈ 0.64); the
-    # bridge (default warm start) removes most of it (measured ≈ 0.09; what remains is the bias from W = tanh(U) + 0.2U² not being
-    # injective for U < -1.1, so no exact bridge exists, plus the Monte-Carlo error of the w integral)
+    # bridge (default warm start) removes most of it (measured ≈ 0.09; what remains is the bias from
+    # W = tanh(U) + 0.2U² not being injective for U < -1.1, so no exact bridge exists, plus the Monte-Carlo error of
+    # the w integral)
     assert naive_obs_error > 0.4
     assert bridge_obs_error < 0.5 * naive_obs_error
     assert bridge_obs_error < 0.2
@@ -212,8 +213,8 @@ def test_models_agree_without_confounding() -> None:
     obs, action = query_points()
     naive_prediction, bridge_prediction = naive.predict(obs, action), bridge.predict(obs, action)
     # κ = 0: E[s'|s,a] is the interventional mean, so both are unbiased; measured naive ≈ 0.006 / 0.03 (reward),
-    # bridge ≈ 0.02 / 0.005 (0.02 / 0.07 without the warm start; the MMR fit is less efficient than least squares, plus Monte-Carlo error), apart
-    # ≈ 0.025 / 0.03
+    # bridge ≈ 0.02 / 0.005 (0.02 / 0.07 without the warm start; the MMR fit is less efficient than least squares,
+    # plus Monte-Carlo error), apart ≈ 0.025 / 0.03
     for prediction in (naive_prediction, bridge_prediction):
         obs_error, reward_error = interventional_errors(*prediction, obs, action)
         assert obs_error < 0.08 and reward_error < 0.12
