@@ -214,7 +214,7 @@ def test_models_agree_without_confounding() -> None:
     naive_prediction, bridge_prediction = naive.predict(obs, action), bridge.predict(obs, action)
     # κ = 0: E[s'|s,a] is the interventional mean, so both are unbiased; measured naive ≈ 0.006 / 0.03 (reward),
     # bridge ≈ 0.02 / 0.005 (0.02 / 0.07 without the warm start; the MMR fit is less efficient than least squares,
-    # plus Monte-Carlo error), apart ≈ 0.025 / 0.03
+    # plus Monte-Carlo error); apart ≈ 0.025 / 0.03 (measured without the warm start)
     for prediction in (naive_prediction, bridge_prediction):
         obs_error, reward_error = interventional_errors(*prediction, obs, action)
         assert obs_error < 0.08 and reward_error < 0.12
