@@ -62,7 +62,9 @@ class BridgeWorldModel(WorldModel):
         error of h(s, a, w) against y, the (s, a, w) regression, before the moment loss takes over (patience does not
         count during them). That regression is itself a bridge when W pins down U, and a start from which the moment
         loss only corrects what W misses. The default 500 beat 0 (and matched 1000) on HalfCheetah, Hopper and the
-        analytic env at proxy noise 0.05 and 0.5, for the state and the reward (``results/model_error/warm_start.md``)
+        analytic env at proxy noise 0.05 and 0.5, for the state and the reward (``results/model_error/warm_start.md``);
+        it hurts where W is a weak proxy and the budget is short (the RHC estimator turns it off, see
+        :class:`~sb3_dpc.ope.estimators.dpc.DPCEstimator`)
     :param holdout_ratio: held-out fraction
     :param max_holdout: cap on held-out rows
     :param patience: epochs without improvement before stopping

@@ -29,8 +29,10 @@ class DPCEstimator(PolicyValueEstimator):
     E_{w ~ p(w | x_i)} h_R(x_i, a, w) through the model's interventional ``predict`` (DESIGN.md §3).
 
     :param model_kwargs: further :class:`BridgeWorldModel` arguments (default: the k-nearest-neighbour proxy
-        sampler, since W depends on X in RHC, and a patience that never stops the fit before the gradient-step
-        budget: the model's default of 5 epochs stops after a few dozen steps on a few thousand rows)
+        sampler, since W depends on X in RHC; a patience that never stops the fit before the gradient-step
+        budget: the model's default of 5 epochs stops after a few dozen steps on a few thousand rows; and no warm
+        start: with weak proxies the (x, a, w) regression it starts from is the confounded answer, and on the
+        synthetic linear truth 500 warm-start steps left DPC 1.6 days off the effect against < 0.5 without)
     """
 
     name = "dpc"
@@ -57,6 +59,7 @@ class DPCEstimator(PolicyValueEstimator):
                 "max_gradient_steps": self.max_gradient_steps,
                 "patience": self.max_gradient_steps,
                 "proxy_sampler": "knn",
+                "warm_start_steps": 0,
                 "device": self.device,
                 "seed": self.seed,
                 **self.model_kwargs,
