@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import ray
 import yaml
+from terminal import run_in_terminal
 
 from sb3_dpc.experiments import aggregate
 from sb3_dpc.experiments.cells import COMPLETE_FILE, Cell
@@ -212,28 +213,14 @@ def test_rliable_aggregation_of_synthetic_rows_gives_the_known_iqm(tmp_path) -> 
 
 
 def test_progress_bar_on_a_terminal(tmp_path) -> None:
-    import pty
-    import subprocess
     import sys
 
-    master, slave = pty.openpty()
     argv = ["train", "--env", "Linear", "--algo", "sac", "-n", "200", "--eval-freq", "100", "--eval-episodes", "1",
             "--preset", "cpu", "--verbose", "0", "-params", "learning_starts:100", "batch_size:32",
             "--workers", "1", "--out", str(tmp_path / "sweep")]  # fmt: skip
     env = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}
-    process = subprocess.Popen([sys.executable, "-m", "sb3_dpc.sweep", *argv], stdout=slave, stderr=slave, env=env)
-    os.close(slave)
-    output = b""
-    while True:
-        try:
-            chunk = os.read(master, 4096)
-        except OSError:  # the child closed the terminal
-            break
-        if not chunk:
-            break
-        output += chunk
-    assert process.wait() == 0
-    text = output.decode(errors="replace")
+    status, text = run_in_terminal([sys.executable, "-m", "sb3_dpc.sweep", *argv], env)
+    assert status == 0
     assert "sweep: 100%" in text and "1/1" in text and "done 1, running 0, failed 0" in text
     assert f"[1/1] done {LINEAR}-sac-seed0" in text
 

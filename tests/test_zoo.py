@@ -16,6 +16,7 @@ from rl_zoo3.plots.plot_train import plot_train
 from rl_zoo3.utils import ALGOS as ZOO_ALGOS
 from rl_zoo3.utils import EnvironmentName, get_model_path, get_saved_hyperparams
 from stable_baselines3.common.monitor import load_results
+from terminal import run_in_terminal
 from test_run_cli import LINEAR, TINY, TINY_MODEL_BASED, _argv
 
 import sb3_dpc  # noqa: F401
@@ -205,25 +206,10 @@ def test_n_envs_and_normalize_keys(tmp_path) -> None:
 
 
 def test_progress_bar_on_a_terminal(tmp_path) -> None:
-    import os
-    import pty
-
-    master, slave = pty.openpty()
     argv = _argv("Linear", "sac", tmp_path, n=200)
     argv.remove("--no-progress")
-    process = subprocess.Popen([sys.executable, "-m", "sb3_dpc.run", *argv], stdout=slave, stderr=slave, env=ENV)
-    os.close(slave)
-    output = b""
-    while True:
-        try:
-            chunk = os.read(master, 4096)
-        except OSError:  # the child closed the terminal
-            break
-        if not chunk:
-            break
-        output += chunk
-    assert process.wait() == 0
-    text = output.decode(errors="replace")
+    status, text = run_in_terminal([sys.executable, "-m", "sb3_dpc.run", *argv], ENV)
+    assert status == 0
     assert "━" in text and "200/200" in text  # SB3's (rich) progress bar
     assert "progress: " not in text  # the plain lines are for files and pipes
 

@@ -16,7 +16,7 @@ import torch as th
 from sb3_dpc.world_models.base import TensorDict, Transitions
 from sb3_dpc.world_models.layers import Normalizer
 from sb3_dpc.world_models.naive import MBPO_HIDDEN_SIZES, MBPO_WEIGHT_DECAYS, GaussianEnsemble, NaiveWorldModel
-from sb3_dpc.world_models.proxy_samplers import make_proxy_sampler
+from sb3_dpc.world_models.proxy_samplers import make_proxy_sampler, proxy_rows
 
 
 class AdjustedWorldModel(NaiveWorldModel):
@@ -129,10 +129,7 @@ class AdjustedWorldModel(NaiveWorldModel):
     def _member_moments(self, obs: th.Tensor, action: th.Tensor, rng: np.random.Generator) -> tuple[th.Tensor, th.Tensor]:
         n, k = obs.shape[0], self.n_proxy_samples
         # w ~ p(w | s) only, K draws per elite and state
-        proxy_w = self.proxy_w_sampler.sample(obs, self.n_elites * k, rng).view(n, self.n_elites, k, self.proxy_w_dim)
-        proxy_w = proxy_w.transpose(0, 1).reshape(self.n_elites, n * k, self.proxy_w_dim)
-        obs_k = obs.repeat_interleave(k, dim=0).expand(self.n_elites, -1, -1)
-        action_k = action.repeat_interleave(k, dim=0).expand(self.n_elites, -1, -1)
+        obs_k, action_k, proxy_w = self.proxy_w_sampler.member_draws(obs, action, self.n_elites, k, rng)
         inputs = self.normalizers["inputs"](th.cat([obs_k, action_k, proxy_w], dim=-1))
         mean, logvar = self.network(inputs, self.elites)
         targets = self.normalizers["targets"]
@@ -159,10 +156,7 @@ class AdjustedWorldModel(NaiveWorldModel):
         :return: next_obs (n, ds) and reward (n,) (or (ds,) and a 0-d array for 1-D inputs)
         """
         obs_t, action_t, single = self._as_tensors(obs, action)
-        proxy_w = np.asarray(proxy_w, dtype=np.float32)
-        proxy_w = proxy_w[None] if single and proxy_w.ndim == 1 else proxy_w
-        if proxy_w.shape != (obs_t.shape[0], self.proxy_w_dim):
-            raise ValueError(f"proxy_w must be ({obs_t.shape[0]}, {self.proxy_w_dim}) like obs, got {proxy_w.shape}")
+        proxy_w = proxy_rows(proxy_w, obs_t.shape[0], self.proxy_w_dim, single)
         inputs = self.normalizers["inputs"](th.cat([obs_t, action_t, th.as_tensor(proxy_w, device=self.device)], dim=-1))
         mean, _ = self.network(inputs, self.elites)
         out = self.normalizers["targets"].inverse(mean).mean(dim=0)

@@ -10,7 +10,7 @@ from sb3_dpc.world_models.base import TensorDict, Transitions, WorldModel
 from sb3_dpc.world_models.kernels import STATISTICS, Statistic, median_bandwidth, mmr_loss, product_rbf_kernel
 from sb3_dpc.world_models.layers import EnsembleMLP, Normalizer
 from sb3_dpc.world_models.naive import MBPO_HIDDEN_SIZES, MBPO_WEIGHT_DECAYS
-from sb3_dpc.world_models.proxy_samplers import make_proxy_sampler
+from sb3_dpc.world_models.proxy_samplers import make_proxy_sampler, proxy_rows
 
 #: rows the median heuristic of a minibatch is computed on: its cost grows as rows^2, and 128 random rows
 #: give the median pairwise distance of standardised data to within a few percent (as a 512-row batch does)
@@ -270,10 +270,7 @@ class BridgeWorldModel(WorldModel):
     def _member_moments(self, obs: th.Tensor, action: th.Tensor, rng: np.random.Generator) -> tuple[th.Tensor, th.Tensor]:
         n, k = obs.shape[0], self.n_proxy_samples
         # w ~ p(w | s) only, K independent draws per elite and state (DESIGN.md §3)
-        proxy_w = self.proxy_w_sampler.sample(obs, self.n_elites * k, rng).view(n, self.n_elites, k, self.proxy_w_dim)
-        proxy_w = proxy_w.transpose(0, 1).reshape(self.n_elites, n * k, self.proxy_w_dim)
-        obs_k = obs.repeat_interleave(k, dim=0).expand(self.n_elites, -1, -1)
-        action_k = action.repeat_interleave(k, dim=0).expand(self.n_elites, -1, -1)
+        obs_k, action_k, proxy_w = self.proxy_w_sampler.member_draws(obs, action, self.n_elites, k, rng)
         bridge = self._bridge(obs_k, action_k, proxy_w, self.elites).view(self.n_elites, n, k, self.output_dim)
         mean = bridge.mean(dim=2)
         return mean, self.residual_var[self.elites, None, :].expand_as(mean)
@@ -299,10 +296,7 @@ class BridgeWorldModel(WorldModel):
         :return: next_obs (n, ds) and reward (n,) implied by h (or (ds,) and a 0-d array for 1-D inputs)
         """
         obs_t, action_t, single = self._as_tensors(obs, action)
-        proxy_w = np.asarray(proxy_w, dtype=np.float32)
-        proxy_w = proxy_w[None] if single and proxy_w.ndim == 1 else proxy_w
-        if proxy_w.shape != (obs_t.shape[0], self.proxy_w_dim):
-            raise ValueError(f"proxy_w must be ({obs_t.shape[0]}, {self.proxy_w_dim}) like obs, got {proxy_w.shape}")
+        proxy_w = proxy_rows(proxy_w, obs_t.shape[0], self.proxy_w_dim, single)
         bridge = self._bridge(obs_t, action_t, th.as_tensor(proxy_w, device=self.device), self.elites).mean(dim=0)
         bridge[:, : self.obs_dim] += obs_t
         out = bridge.cpu().numpy()

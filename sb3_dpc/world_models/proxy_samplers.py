@@ -63,6 +63,24 @@ class ProxySampler(ABC):
         rows = self._sample_rows(obs, n_samples, rng)
         return self.tensors["proxy_w"][rows]
 
+    def member_draws(
+        self, obs: th.Tensor, action: th.Tensor, n_members: int, n_samples: int, rng: np.random.Generator
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """
+        ``n_samples`` independent draws of w ~ p(w | s) per member and state, with the states and actions repeated to
+        match: the batched inputs of a w integral over ``n_members`` ensemble members.
+
+        :param obs: (n, ds)
+        :param action: (n, da)
+        :return: obs, action and proxy_w, each (n_members, n * n_samples, .), rows of one state contiguous
+        """
+        draws = self.sample(obs, n_members * n_samples, rng)  # (n, n_members * n_samples, dw)
+        n, dw = obs.shape[0], draws.shape[-1]
+        proxy_w = draws.view(n, n_members, n_samples, dw).transpose(0, 1).reshape(n_members, n * n_samples, dw)
+        obs_k = obs.repeat_interleave(n_samples, dim=0).expand(n_members, -1, -1)
+        action_k = action.repeat_interleave(n_samples, dim=0).expand(n_members, -1, -1)
+        return obs_k, action_k, proxy_w
+
     @abstractmethod
     def _sample_rows(self, obs: th.Tensor, n_samples: int, rng: np.random.Generator) -> th.Tensor:
         """(n, n_samples) indices into the stored rows."""
@@ -121,6 +139,19 @@ class KNNProxySampler(ProxySampler):
         )
         picks = th.as_tensor(rng.integers(k, size=(obs.shape[0], n_samples)), device=obs.device)
         return neighbours.gather(1, picks)
+
+
+def proxy_rows(proxy_w: np.ndarray, n: int, proxy_w_dim: int, single: bool) -> np.ndarray:
+    """
+    Validated float32 (n, dw) proxies given with ``n`` query rows (a 1-D ``proxy_w`` when the query was one row).
+
+    :raises ValueError: unless the shape is (n, proxy_w_dim)
+    """
+    proxy_w = np.asarray(proxy_w, dtype=np.float32)
+    proxy_w = proxy_w[None] if single and proxy_w.ndim == 1 else proxy_w
+    if proxy_w.shape != (n, proxy_w_dim):
+        raise ValueError(f"proxy_w must be ({n}, {proxy_w_dim}) like obs, got {proxy_w.shape}")
+    return proxy_w
 
 
 PROXY_SAMPLERS: dict[str, type[ProxySampler]] = {
