@@ -87,7 +87,8 @@ class DPCDynamicsCallback(BaseCallback):
     :param oracle_env: an env with ``unwrapped.interventional_mean`` (same task and kwargs as the training env):
         then the k-step interventional error of the model on the current policy's actions is logged
     :param kstep_horizon: longest horizon of that error (logged at 1 and at this horizon)
-    :param kstep_eval_freq: fits between two k-step evaluations
+    :param kstep_eval_freq: fits between two k-step evaluations (each just before a fit, of the model fitted at the
+        previous one, from the real states that arrived in between)
     :param kstep_n_starts: real start states (their ``sim_state`` from the buffer) per evaluation
     :param kstep_mc_samples: oracle Monte-Carlo copies per start
     :param seed: seeds the rollouts
@@ -148,7 +149,9 @@ class DPCDynamicsCallback(BaseCallback):
         self.total_rollout_seconds = 0.0
         self.total_rollout_transitions = 0
         self.n_skipped_fits = 0
+        self.kstep_errors: list[dict[str, float]] = []
         self._last_fit_step: int | None = None
+        self._fit_position: int | None = None  # the real buffer's write position at the last fit
 
     def _init_callback(self) -> None:
         buffer = self.model.replay_buffer
@@ -204,7 +207,17 @@ class DPCDynamicsCallback(BaseCallback):
         buffer: ProxyReplayBuffer = self.model.replay_buffer
         if not self._enough_data(buffer):
             return
+        held_out = None
+        if self.oracle_env is not None and self._fit_position is not None and (self.n_fits - 1) % self.kstep_eval_freq == 0:
+            # the model in use since the last fit, from the real states that arrived since (it was not fitted on them)
+            held_out = self.kstep_interventional_error(buffer, self._rows_since(buffer, self._fit_position))
+        if held_out:
+            self.kstep_errors.append(
+                {"timesteps": self.num_timesteps, "model_fitted_at": self._last_fit_step}
+                | {f"kstep_error_{k}": error for k, error in held_out.items()}
+            )
         self._last_fit_step = self.num_timesteps
+        self._fit_position = buffer.pos
         real = buffer.real_transitions()
         start = time.perf_counter()
         stats = self.world_model.fit(real, **self.fit_kwargs)
@@ -238,21 +251,37 @@ class DPCDynamicsCallback(BaseCallback):
         self.logger.record("model/total_rollout_seconds", self.total_rollout_seconds)
         self.logger.record("model/model_buffer_size", self.model_buffer.size() * self.model_buffer.n_envs)
         self.logger.record("model/skipped_fits", self.n_skipped_fits)
-        if self.oracle_env is not None and (self.n_fits - 1) % self.kstep_eval_freq == 0:
-            for k, error in self.kstep_interventional_error(buffer).items():
-                self.logger.record(f"model/kstep_error_{k}", error)
+        for k, error in (held_out or {}).items():
+            self.logger.record(f"model/kstep_error_{k}", error)
         self.logger.dump(self.num_timesteps)
 
-    def kstep_interventional_error(self, buffer: ProxyReplayBuffer) -> dict[int, float]:
+    @staticmethod
+    def _rows_since(buffer: ProxyReplayBuffer, position: int) -> np.ndarray:
+        """Flat row indices (as in ``real_transitions``) of the real rows written since the buffer was at ``position``."""
+        written = (buffer.pos - position) % buffer.buffer_size
+        slots = (position + np.arange(written)) % buffer.buffer_size
+        return (slots[:, None] * buffer.n_envs + np.arange(buffer.n_envs)).ravel()
+
+    def kstep_interventional_error(self, buffer: ProxyReplayBuffer, rows: np.ndarray | None = None) -> dict[int, float]:
         """
         The model's interventional error against the oracle from real states of the buffer, on the current policy's
-        deterministic actions (chosen along the model's own rollout, then fixed open-loop for the truth).
+        deterministic actions (chosen along the model's own rollout, then fixed open-loop for the truth). The loop
+        calls it just before each ``kstep_eval_freq``-th fit, from the states that arrived since the previous fit: the
+        model's held-out error where the policy currently goes (logged as ``model/kstep_error_<k>`` and kept in
+        :attr:`kstep_errors`).
 
+        :param rows: candidate start rows (flat indices of ``real_transitions``; default: all); rows whose transition
+            terminated are left out (their next state is no start state)
         :return: {1: error at step 1, kstep_horizon: error at that step}
         """
-        next_obs = buffer.real_transitions().next_obs
+        real = buffer.real_transitions()
         states = buffer.real_next_sim_states()
-        rows = self.rng.choice(len(next_obs), size=min(self.kstep_n_starts, len(next_obs)), replace=False)
+        candidates = np.arange(len(real.next_obs)) if rows is None else np.asarray(rows)
+        candidates = candidates[~real.terminated[candidates]]
+        if len(candidates) == 0:
+            return {}
+        next_obs = real.next_obs
+        rows = self.rng.choice(candidates, size=min(self.kstep_n_starts, len(candidates)), replace=False)
         obs, actions = next_obs[rows], []
         policy = self.rollout_policy()
         for _ in range(self.kstep_horizon):

@@ -1,6 +1,7 @@
 """Argument parsing shared by the entry points: argparse whose errors are one line and exit with status 2."""
 
 import argparse
+import os
 import sys
 from typing import NoReturn
 
@@ -11,6 +12,11 @@ class OneLineArgumentParser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
         print(f"{self.prog}: error: {' '.join(message.split())}", file=sys.stderr)
         sys.exit(2)
+
+
+def available_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask where the OS has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def positive_int(text: str) -> int:

@@ -24,7 +24,7 @@ import torch as th
 
 import sb3_dpc  # noqa: F401  (registers the envs)
 from sb3_dpc.algos import ALGOS
-from sb3_dpc.cli import OneLineArgumentParser, positive_int
+from sb3_dpc.cli import OneLineArgumentParser, available_cores, positive_int
 from sb3_dpc.hyperparams import PRESETS
 from sb3_dpc.utils import parse_key_values
 from sb3_dpc.zoo.deployment import evaluate_run, load_run
@@ -58,7 +58,8 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("-conf", "--conf-file", dest="conf", default=None, help="a YAML file instead of zoo_configs/")
     parser.add_argument("--preset", default="full", choices=PRESETS, help="full scale (MBPO) or cpu (laptop)")
     parser.add_argument("--device", default="auto")
-    parser.add_argument("--threads", type=positive_int, default=1, help="torch threads")
+    threads_help = f"torch threads (default: this process's cores, {available_cores()} here)"
+    parser.add_argument("--threads", type=positive_int, default=None, help=threads_help)
     parser.add_argument("--verbose", type=int, default=1, choices=[0, 1, 2], help="0 quiet, 1 SB3's log table, 2 debug")
     parser.add_argument("--log-interval", type=int, default=-1, help="episodes between log tables (-1: SAC's 4, < -1: none)")
     parser.add_argument("-P", "--progress", dest="progress", action="store_true", default=True, help="progress (default on)")
@@ -92,6 +93,7 @@ def _print_result(folder: Any) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = make_parser()
     args = parser.parse_args(argv)
+    args.threads = available_cores() if args.threads is None else args.threads
     th.set_num_threads(args.threads)
     command = "python -m sb3_dpc.run " + shlex.join(sys.argv[1:] if argv is None else argv)
     try:

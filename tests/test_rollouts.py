@@ -49,7 +49,9 @@ class DisagreementModel:
     def __init__(self, disagreement):
         self.disagreement = disagreement
 
-    def member_predictions(self, obs: np.ndarray, action: np.ndarray, rng: np.random.Generator) -> tuple:
+    def member_predictions(
+        self, obs: np.ndarray, action: np.ndarray, rng: np.random.Generator, proxy_samples: int | None = None
+    ) -> tuple:
         ids, steps = obs[:, 0].astype(int), obs[:, 2].astype(int)
         d = np.asarray(self.disagreement(ids, steps), dtype=np.float32)
         mean = np.zeros((2, len(obs), 4), np.float32)
@@ -207,7 +209,7 @@ def test_strategy_arguments_are_validated() -> None:
     with pytest.raises(ValueError, match="unknown rollout_kwargs"):
         check_keys({"rollout_kwargs": {"zeta": 90}}, "sac-m2ac", "test")
     assert isinstance(make_rollout_strategy("mbpo", rollout_schedule=(1, 2, 1, 3)), MBPORollout)
-    one_member = SimpleNamespace(member_predictions=lambda obs, action, rng: (np.zeros((1, len(obs), 4)),) * 2)
+    one_member = SimpleNamespace(member_predictions=lambda obs, action, rng, proxy_samples: (np.zeros((1, len(obs), 4)),) * 2)
     with pytest.raises(ValueError, match=">= 2 elites"):
         _run(M2ACRollout(horizon=1), one_member, 4)
 

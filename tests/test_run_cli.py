@@ -120,7 +120,7 @@ BAD_INPUT = [
     (["-params", "not_a_key:1"], "unknown hyperparameter"),
     (["-params", "learning_rate:abc"], "learning_rate in -params must be a number > 0, got 'abc'"),
     (["-params", "world_model_kwargs:{bogus: 1}"], "unknown world_model_kwargs ['bogus'] in -params for sac-dpc; allowed:"),
-    (["-params", "model_fit_kwargs:{bogus: 1}"], "allowed: ['max_epochs', 'max_gradient_steps']"),
+    (["-params", "model_fit_kwargs:{bogus: 1}"], "allowed: ['max_epochs', 'max_gradient_steps', 'max_rows']"),
     (["-params", "policy_kwargs:{bogus: 1}"], "cannot build sac-dpc from these hyperparameters"),
     (["-params", "batch_size:1.5"], "batch_size in -params must be an integer >= 1"),
     (["-params", "n_envs:0"], "n_envs in -params must be an integer >= 1"),

@@ -1,4 +1,5 @@
 from pathlib import Path
+from types import SimpleNamespace
 
 import gymnasium as gym
 import numpy as np
@@ -12,6 +13,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 import sb3_dpc  # noqa: F401
 from sb3_dpc.algos import SACDPC
 from sb3_dpc.buffers import ProxyReplayBuffer
+from sb3_dpc.callbacks import DPCDynamicsCallback
 from sb3_dpc.envs import LINEAR_ENV_ID
 from sb3_dpc.rollouts.mbpo import rollout_horizon
 from sb3_dpc.vec_env import ModelVecEnv
@@ -152,6 +154,10 @@ def test_sacdpc_end_to_end_on_linear(world_model: str, tmp_path) -> None:
     agent.world_model.fit = recording_fit
     agent.learn(300)
     assert len(fitted) == 3  # at 100 (learning starts), 200 and 300 steps
+    # the oracle error of the model fitted at 100 (200), from the states of steps 101-200 (201-300), before each refit
+    errors = agent.dynamics_callback.kstep_errors
+    assert [(e["timesteps"], e["model_fitted_at"]) for e in errors] == [(200, 100), (300, 200)]
+    assert all(np.isfinite(e["kstep_error_1"]) and e["kstep_error_1"] >= 0 for e in errors)
     buffer = agent.replay_buffer
     n = len(fitted[-1].action)
     np.testing.assert_array_equal(fitted[-1].action, buffer.extras["applied_action"][:n, 0])
@@ -166,6 +172,12 @@ def test_sacdpc_end_to_end_on_linear(world_model: str, tmp_path) -> None:
     for a, b in zip(agent.world_model.predict(obs, actions), loaded.world_model.predict(obs, actions), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
     assert path.stat().st_size < 2_000_000
+
+
+def test_rows_since_a_fit_follow_the_ring_buffer() -> None:
+    buffer = SimpleNamespace(pos=2, buffer_size=5, n_envs=2)  # written slots 3, 4, 0, 1 since position 3
+    np.testing.assert_array_equal(DPCDynamicsCallback._rows_since(buffer, 3), [6, 7, 8, 9, 0, 1, 2, 3])
+    assert len(DPCDynamicsCallback._rows_since(buffer, 2)) == 0
 
 
 def test_model_vec_env_vecenv_contract() -> None:

@@ -327,6 +327,46 @@ def test_proxy_samplers_draw_from_the_right_rows() -> None:
 
 
 # ---------------------------------------------------------------------------------------------------------------
+# fit budgets
+@pytest.mark.parametrize("name", ["naive", "dpc"])
+def test_max_rows_is_the_same_work_whatever_the_minibatch(name: str, tiny_data: Transitions) -> None:
+    """A rows budget gives each model ceil(rows / its minibatch) steps; with a step cap the tighter one wins."""
+    model = tiny_model(name, max_epochs=None, patience=10**6, batch_size=64 if name == "naive" else 128)
+    assert model.fit(tiny_data, max_rows=1000)["gradient_steps"] == -(-1000 // model.batch_size)
+    assert model.fit(tiny_data, max_rows=1000, max_gradient_steps=2)["gradient_steps"] == 2
+    with pytest.raises(ValueError, match="max_rows must be >= 1"):
+        model.fit(tiny_data, max_rows=0)
+
+
+# shared w draws
+@pytest.mark.parametrize("name", ["dpc", "adjusted"])
+@pytest.mark.parametrize("proxy_samples", [None, 1, 5])
+def test_shared_draws_equal_a_per_member_loop(name: str, proxy_samples: int | None, tiny_data: Transitions) -> None:
+    """Every elite integrates over the same K draws of w: the batched moments equal one member at a time on them."""
+    model = tiny_model(name)
+    model.fit(tiny_data)
+    obs, action = query_points(6)
+    mean, var = model.member_predictions(obs, action, np.random.default_rng(3), proxy_samples=proxy_samples)
+    k = model.n_proxy_samples if proxy_samples is None else proxy_samples
+    obs_t, action_t = th.as_tensor(obs), th.as_tensor(action)
+    draws = model.proxy_w_sampler.sample(obs_t, k, np.random.default_rng(3))  # the same generator state
+    assert mean.shape == (model.n_elites, 6, 4)
+    for index, member in enumerate(model.elites.tolist()):
+        rows = []
+        for j in range(k):
+            inputs = model.normalizers["inputs"](th.cat([obs_t, action_t, draws[:, j]], dim=1))
+            with th.no_grad():
+                out = model.network(inputs, th.tensor([member]))
+            rows.append(model.normalizers["targets"].inverse(out[0] if name == "dpc" else out[0][0]))
+        expected = th.stack(rows).mean(dim=0).numpy()
+        expected[:, :3] += obs
+        np.testing.assert_allclose(mean[index], expected, rtol=1e-5, atol=1e-5)
+    if k == 1 and name == "dpc":  # one shared draw: the residual variance, the members' bridges at one w
+        np.testing.assert_allclose(var, model.residual_var[model.elites, None, :].expand(-1, 6, -1).numpy())
+    with pytest.raises(ValueError, match="proxy_samples must be >= 1"):
+        model.member_predictions(obs, action, proxy_samples=0)
+
+
 # interface
 @pytest.mark.parametrize("name", ["naive", "dpc", "adjusted"])
 def test_prediction_shapes_and_dtypes(name: str, tiny_data: Transitions) -> None:

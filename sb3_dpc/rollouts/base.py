@@ -8,13 +8,16 @@ share of each step; MACURA: every row until its uncertainty first crosses a thre
 
 Predictive distribution of a member (M2AC, MACURA): member k's Gaussian N(μ_k, diag σ²_k) over [s', r], read
 from :meth:`~sb3_dpc.world_models.base.WorldModel.member_predictions`. For the naive model these are its
-Gaussian heads. The bridge model has no likelihood: μ_k is member k's interventional mean (its bridge integrated
-over ``n_proxy_samples`` draws of w ~ p(w | s)) and σ²_k its held-out residual variance per output (the spread of
-y around h_k(s, a, w), computed at the end of each fit), so the rows' uncertainty comes from the disagreement of
-the members' interventional means, measured against that residual variance. Both hosts step each row with a
-draw from the Gaussian of one uniformly random elite (the one M2AC's uncertainty singles out): for the naive
-model exactly :meth:`~sb3_dpc.world_models.base.WorldModel.sample`; for the bridge a draw around the member's
-interventional mean (MBPO's host instead plugs one w draw into the bridge).
+Gaussian heads. The bridge model has no likelihood: μ_k is member k's bridge h_k(s, a, w) at one draw w ~ p(w | s)
+per row, the same draw for every member (``ROLLOUT_PROXY_SAMPLES``), and σ²_k its held-out residual variance per
+output (the spread of y around h_k(s, a, w), computed at the end of each fit). The rows' uncertainty is therefore
+the disagreement of the members' bridges at a common w, with no Monte-Carlo noise of separate draws in it, and a
+step costs one forward per member, as the naive model's (integrating w over K draws per row would cost K). The
+adjusted model likewise evaluates its Gaussian heads at one shared draw. Both hosts step each row with a draw from
+the Gaussian of one uniformly random elite (the one M2AC's uncertainty singles out): for the naive model exactly
+:meth:`~sb3_dpc.world_models.base.WorldModel.sample`; for the bridge h_k(s, a, w) plus its residual noise, so over
+the w draw the row follows the interventional distribution when W pins down U (MBPO's host plugs one w draw into
+the bridge too, without the residual noise).
 """
 
 import numbers
@@ -34,6 +37,8 @@ from sb3_dpc.world_models.base import WorldModel
 
 #: floor on predictive variances in the divergences (a deterministic output would otherwise divide by zero)
 VARIANCE_FLOOR = 1e-12
+#: draws of w ~ p(w | s) per row (shared by the elites) in the members' moments of an uncertainty-aware step
+ROLLOUT_PROXY_SAMPLES = 1
 #: uncertainty quantiles logged per round, as ``model/uncertainty_q<percent>``
 UNCERTAINTY_QUANTILES: tuple[int, ...] = (10, 50, 90)
 
@@ -141,7 +146,7 @@ def model_step(
     :raises ValueError: fewer than 2 elites (no ensemble disagreement to measure)
     """
     action, _ = policy.predict(obs, deterministic=False)
-    mean, var = world_model.member_predictions(obs, action, rng)
+    mean, var = world_model.member_predictions(obs, action, rng, proxy_samples=ROLLOUT_PROXY_SAMPLES)
     n_members, n, _ = mean.shape
     if n_members < 2:
         raise ValueError(f"uncertainty-aware rollouts need >= 2 elites (world model n_elites), got {n_members}")

@@ -32,7 +32,7 @@ class AdjustedWorldModel(NaiveWorldModel):
     :param obs_dim: observation size
     :param action_dim: action size
     :param proxy_w_dim: outcome-inducing proxy size dw (>= 1)
-    :param n_proxy_samples: w draws per elite and state in :meth:`predict`
+    :param n_proxy_samples: w draws per state in :meth:`predict` (the same draws for every elite)
     :param proxy_sampler: "marginal" (exact when W ⊥ S) or "knn"
     :param proxy_sampler_kwargs: constructor arguments of the proxy sampler
     :param kwargs: the :class:`NaiveWorldModel` arguments (ensemble size, widths, fit budget, ...)
@@ -123,13 +123,16 @@ class AdjustedWorldModel(NaiveWorldModel):
         )
         return super()._prepare_fit(augmented, train_rows, holdout_rows)
 
-    def _prediction_chunk_rows(self) -> int:
-        return max(1, self._prediction_rows_budget // (self.n_elites * self.n_proxy_samples))
+    def _prediction_chunk_rows(self, proxy_samples: int | None = None) -> int:
+        draws = self.n_proxy_samples if proxy_samples is None else proxy_samples
+        return max(1, self._prediction_rows_budget // (self.n_elites * draws))
 
-    def _member_moments(self, obs: th.Tensor, action: th.Tensor, rng: np.random.Generator) -> tuple[th.Tensor, th.Tensor]:
-        n, k = obs.shape[0], self.n_proxy_samples
-        # w ~ p(w | s) only, K draws per elite and state
-        obs_k, action_k, proxy_w = self.proxy_w_sampler.member_draws(obs, action, self.n_elites, k, rng)
+    def _member_moments(
+        self, obs: th.Tensor, action: th.Tensor, rng: np.random.Generator, proxy_samples: int | None = None
+    ) -> tuple[th.Tensor, th.Tensor]:
+        n, k = obs.shape[0], self.n_proxy_samples if proxy_samples is None else proxy_samples
+        # w ~ p(w | s) only, K draws per state shared by the elites
+        obs_k, action_k, proxy_w = self.proxy_w_sampler.shared_draws(obs, action, k, rng)
         inputs = self.normalizers["inputs"](th.cat([obs_k, action_k, proxy_w], dim=-1))
         mean, logvar = self.network(inputs, self.elites)
         targets = self.normalizers["targets"]

@@ -269,15 +269,22 @@ class WorldModel(ABC):
         """Hook after the snapshots of the best members are restored and the elites chosen."""
 
     @abstractmethod
-    def _member_moments(self, obs: th.Tensor, action: th.Tensor, rng: np.random.Generator) -> tuple[th.Tensor, th.Tensor]:
-        """(n_elites, n, ds + 1) mean and variance of [Δs, r] per elite, in the data's units."""
+    def _member_moments(
+        self, obs: th.Tensor, action: th.Tensor, rng: np.random.Generator, proxy_samples: int | None
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """
+        (n_elites, n, ds + 1) mean and variance of [Δs, r] per elite, in the data's units.
+
+        :param proxy_samples: draws of w ~ p(w | s) per state, shared by the elites, for models that integrate over
+            the outcome proxy (None: the model's ``n_proxy_samples``); ignored by models that do not
+        """
 
     @abstractmethod
     def _sample(self, obs: th.Tensor, action: th.Tensor, rng: np.random.Generator) -> th.Tensor:
         """(n, ds + 1) sampled [Δs, r] in the data's units, a random elite per row."""
 
-    def _prediction_chunk_rows(self) -> int:
-        """Rows per prediction chunk."""
+    def _prediction_chunk_rows(self, proxy_samples: int | None = None) -> int:
+        """Rows per prediction chunk (``proxy_samples`` as in :meth:`_member_moments`)."""
         return max(1, self._prediction_rows_budget // self.n_elites)
 
     def _check_transitions(self, data: Transitions) -> None:
@@ -300,13 +307,22 @@ class WorldModel(ABC):
             n += 1
         return n
 
-    def fit(self, data: Transitions, max_epochs: int | None = None, max_gradient_steps: int | None = None) -> dict[str, float]:
+    def fit(
+        self,
+        data: Transitions,
+        max_epochs: int | None = None,
+        max_gradient_steps: int | None = None,
+        max_rows: int | None = None,
+    ) -> dict[str, float]:
         """
         Fit (or keep fitting) the ensemble on ``data``.
 
         :param data: real transitions (the applied action, with proxies for the bridge model)
         :param max_epochs: override of the constructor's ``max_epochs`` for this call
         :param max_gradient_steps: override of the constructor's ``max_gradient_steps`` for this call
+        :param max_rows: cap on the training rows this call processes per member (gradient steps x minibatch rows,
+            rounded up to whole steps): a budget that means the same work for models with different ``batch_size``
+            (the bridge's 512 rows against the naive model's 256); with ``max_gradient_steps`` the tighter cap applies
         :return: ``train_loss`` (mean data loss of the last epoch, over members), ``holdout_loss`` (mean
             held-out loss of the elites), ``fit_seconds``, ``epochs``, ``gradient_steps``, ``n_train``,
             ``n_holdout``
@@ -315,6 +331,8 @@ class WorldModel(ABC):
         self._check_transitions(data)
         max_epochs = self.max_epochs if max_epochs is None else max_epochs
         max_gradient_steps = self.max_gradient_steps if max_gradient_steps is None else max_gradient_steps
+        if max_rows is not None and max_rows < 1:
+            raise ValueError(f"max_rows must be >= 1 or None, got {max_rows}")
         n = data.n_transitions
         n_holdout = self._n_holdout(n)
         n_train = n - n_holdout
@@ -323,6 +341,9 @@ class WorldModel(ABC):
         permutation = th.randperm(n, generator=self._generator).numpy()
         train, holdout = self._prepare_fit(data, permutation[n_holdout:], permutation[:n_holdout])
         batch_size = min(self.batch_size, n_train)
+        if max_rows is not None:
+            row_steps = -(-max_rows // batch_size)
+            max_gradient_steps = row_steps if max_gradient_steps is None else min(max_gradient_steps, row_steps)
         if self.bootstrap:
             member_rows = th.randint(n_train, (self.ensemble_size, n_train), generator=self._generator)
         else:
@@ -401,7 +422,11 @@ class WorldModel(ABC):
 
     @th.no_grad()
     def member_predictions(
-        self, obs: np.ndarray, action: np.ndarray, rng: np.random.Generator | None = None
+        self,
+        obs: np.ndarray,
+        action: np.ndarray,
+        rng: np.random.Generator | None = None,
+        proxy_samples: int | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """
         Per-elite predictive mean and variance of [s', r], e.g. for uncertainty-aware rollouts (M2AC, MACURA).
@@ -410,15 +435,20 @@ class WorldModel(ABC):
         :param action: (n, da) or (da,) applied (interventional) actions
         :param rng: randomness of models that integrate over sampled quantities (the bridge's w draws);
             default: a fixed-seed generator, so the result is a deterministic function of the inputs
+        :param proxy_samples: for the models that integrate over w ~ p(w | s) (bridge, adjusted): draws per state,
+            the same draws for every elite (None: the model's ``n_proxy_samples``); the naive model ignores it
         :return: mean and variance, each (n_elites, n, ds + 1) (or (n_elites, ds + 1) for 1-D inputs); the
             last column is the reward
         """
+        if proxy_samples is not None and proxy_samples < 1:
+            raise ValueError(f"proxy_samples must be >= 1 or None, got {proxy_samples}")
         obs_t, action_t, single = self._as_tensors(obs, action)
         rng = self._default_rng(rng)
         means, variances = [], []
-        for first in range(0, max(obs_t.shape[0], 1), self._prediction_chunk_rows()):
-            chunk = slice(first, first + self._prediction_chunk_rows())
-            mean, var = self._member_moments(obs_t[chunk], action_t[chunk], rng)
+        chunk_rows = self._prediction_chunk_rows(proxy_samples)
+        for first in range(0, max(obs_t.shape[0], 1), chunk_rows):
+            chunk = slice(first, first + chunk_rows)
+            mean, var = self._member_moments(obs_t[chunk], action_t[chunk], rng, proxy_samples)
             mean[..., : self.obs_dim] += obs_t[chunk]
             means.append(mean)
             variances.append(var)

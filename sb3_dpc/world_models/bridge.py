@@ -35,8 +35,8 @@ class BridgeWorldModel(WorldModel):
 
     Early stopping, snapshots and elites use the held-out U-statistic (whatever ``statistic`` trains),
     averaged over held-out chunks of about ``batch_size`` rows, each with its own kernel (computed once per
-    fit). :meth:`predict` integrates w over ``n_proxy_samples`` draws from the proxy sampler per elite given
-    s only (never given a or z) and averages the elites. :meth:`sample` uses one w draw and a random elite
+    fit). :meth:`predict` integrates w over ``n_proxy_samples`` draws from the proxy sampler given s only (never
+    given a or z), the same draws for every elite, and averages the elites. :meth:`sample` uses one w draw and a random elite
     per row. :meth:`member_predictions` reports as variance each member's held-out residual variance per
     output (in data units, computed at the end of each fit): the noise of y around h(s, a, w), the bridge
     having no likelihood.
@@ -53,7 +53,8 @@ class BridgeWorldModel(WorldModel):
     :param batch_size: minibatch rows per member; the kernel needs many rows (DESIGN.md §4: >= 512)
     :param statistic: training statistic, "U" (diagonal removed, Kompa et al.) or "V" (seed eq. 9)
     :param bandwidth_multiplier: RBF bandwidth per block as a multiple of the median pairwise distance
-    :param n_proxy_samples: w draws per elite and state in :meth:`predict`
+    :param n_proxy_samples: w draws per state in :meth:`predict` and :meth:`member_predictions` (the same draws for
+        every elite)
     :param proxy_sampler: "marginal" (exact when W ⊥ S) or "knn" (see :mod:`proxy_samplers`)
     :param proxy_sampler_kwargs: constructor arguments of the proxy sampler
     :param discrete_action: the action takes a few discrete values (e.g. a 0/1 treatment): its kernel block is
@@ -251,8 +252,9 @@ class BridgeWorldModel(WorldModel):
         residuals = self._holdout_residuals(holdout).flatten(1, 2) * self.normalizers["targets"].std
         self.residual_var = residuals.var(dim=1, unbiased=False)
 
-    def _prediction_chunk_rows(self) -> int:
-        return max(1, self._prediction_rows_budget // (self.n_elites * self.n_proxy_samples))
+    def _prediction_chunk_rows(self, proxy_samples: int | None = None) -> int:
+        draws = self.n_proxy_samples if proxy_samples is None else proxy_samples
+        return max(1, self._prediction_rows_budget // (self.n_elites * draws))
 
     def _bridge(self, obs: th.Tensor, action: th.Tensor, proxy_w: th.Tensor, members: th.Tensor) -> th.Tensor:
         """
@@ -267,10 +269,12 @@ class BridgeWorldModel(WorldModel):
         inputs = self.normalizers["inputs"](th.cat([obs, action, proxy_w], dim=-1))
         return self.normalizers["targets"].inverse(self.network(inputs, members))
 
-    def _member_moments(self, obs: th.Tensor, action: th.Tensor, rng: np.random.Generator) -> tuple[th.Tensor, th.Tensor]:
-        n, k = obs.shape[0], self.n_proxy_samples
-        # w ~ p(w | s) only, K independent draws per elite and state (DESIGN.md §3)
-        obs_k, action_k, proxy_w = self.proxy_w_sampler.member_draws(obs, action, self.n_elites, k, rng)
+    def _member_moments(
+        self, obs: th.Tensor, action: th.Tensor, rng: np.random.Generator, proxy_samples: int | None = None
+    ) -> tuple[th.Tensor, th.Tensor]:
+        n, k = obs.shape[0], self.n_proxy_samples if proxy_samples is None else proxy_samples
+        # w ~ p(w | s) only (DESIGN.md §3), K draws per state shared by the elites: one batched forward
+        obs_k, action_k, proxy_w = self.proxy_w_sampler.shared_draws(obs, action, k, rng)
         bridge = self._bridge(obs_k, action_k, proxy_w, self.elites).view(self.n_elites, n, k, self.output_dim)
         mean = bridge.mean(dim=2)
         return mean, self.residual_var[self.elites, None, :].expand_as(mean)

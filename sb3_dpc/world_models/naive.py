@@ -171,7 +171,9 @@ class NaiveWorldModel(WorldModel):
     def _standardised_inputs(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
         return self.normalizers["inputs"](th.cat([obs, action], dim=-1))
 
-    def _member_moments(self, obs: th.Tensor, action: th.Tensor, rng: np.random.Generator) -> tuple[th.Tensor, th.Tensor]:
+    def _member_moments(
+        self, obs: th.Tensor, action: th.Tensor, rng: np.random.Generator, proxy_samples: int | None = None
+    ) -> tuple[th.Tensor, th.Tensor]:
         mean, logvar = self.network(self._standardised_inputs(obs, action), self.elites)
         targets = self.normalizers["targets"]
         return targets.inverse(mean), logvar.exp() * targets.std**2

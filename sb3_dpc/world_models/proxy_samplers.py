@@ -63,23 +63,20 @@ class ProxySampler(ABC):
         rows = self._sample_rows(obs, n_samples, rng)
         return self.tensors["proxy_w"][rows]
 
-    def member_draws(
-        self, obs: th.Tensor, action: th.Tensor, n_members: int, n_samples: int, rng: np.random.Generator
+    def shared_draws(
+        self, obs: th.Tensor, action: th.Tensor, n_samples: int, rng: np.random.Generator
     ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         """
-        ``n_samples`` independent draws of w ~ p(w | s) per member and state, with the states and actions repeated to
-        match: the batched inputs of a w integral over ``n_members`` ensemble members.
+        ``n_samples`` independent draws of w ~ p(w | s) per state, with the states and actions repeated to match: the
+        inputs of a w integral that every ensemble member evaluates on the same draws (one batched forward, and the
+        members' integrals differ by their functions alone, not by Monte-Carlo noise).
 
         :param obs: (n, ds)
         :param action: (n, da)
-        :return: obs, action and proxy_w, each (n_members, n * n_samples, .), rows of one state contiguous
+        :return: obs, action and proxy_w, each (n * n_samples, .), the rows of one state contiguous
         """
-        draws = self.sample(obs, n_members * n_samples, rng)  # (n, n_members * n_samples, dw)
-        n, dw = obs.shape[0], draws.shape[-1]
-        proxy_w = draws.view(n, n_members, n_samples, dw).transpose(0, 1).reshape(n_members, n * n_samples, dw)
-        obs_k = obs.repeat_interleave(n_samples, dim=0).expand(n_members, -1, -1)
-        action_k = action.repeat_interleave(n_samples, dim=0).expand(n_members, -1, -1)
-        return obs_k, action_k, proxy_w
+        proxy_w = self.sample(obs, n_samples, rng).flatten(0, 1)  # (n * n_samples, dw)
+        return obs.repeat_interleave(n_samples, dim=0), action.repeat_interleave(n_samples, dim=0), proxy_w
 
     @abstractmethod
     def _sample_rows(self, obs: th.Tensor, n_samples: int, rng: np.random.Generator) -> th.Tensor:

@@ -193,7 +193,7 @@ def _save(agent: SAC, run: RunFolder, resolved: dict[str, Any], save_replay_buff
         callback = agent.dynamics_callback
         timing.update(model_fit_seconds=callback.total_fit_seconds, rollout_seconds=callback.total_rollout_seconds)
         timing.update(rollout_transitions=callback.total_rollout_transitions, model_fits=callback.n_fits)
-        timing.update(skipped_fits=callback.n_skipped_fits)
+        timing.update(skipped_fits=callback.n_skipped_fits, kstep_errors=callback.kstep_errors)
     atomic_write_json(run.timing_file, timing)
 
 
