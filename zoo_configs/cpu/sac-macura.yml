@@ -1,8 +1,8 @@
 # sac-macura at laptop scale: SAC on MACURA's uncertainty-aware rollouts (per-task zeta, xi; max horizon 10) of the
-# naive (confounded) MBPO ensemble. The CPU settings of ./sac-mbpo.yml (20k env steps, 5 SAC updates per step,
-# 5k-row rollouts, 5-member 3x200 world model refitted for at most 300 gradient steps every 250 steps) with the
-# host's own rollout rules (rollout_kwargs -> the rollout strategy); the full-scale settings are in ../sac-
-# macura.yml.
+# naive (confounded) MBPO ensemble. The CPU settings of ./sac-mbpo.yml (20k env steps, 5 SAC updates per step, 5k-row
+# rollouts, 5-member 3x200 world model refitted on at most 76.8k rows (300 x 256-row minibatches; the bridge: 150 x
+# 512) every 250 steps) with the host's own rollout rules (rollout_kwargs -> the rollout strategy); the full-scale
+# settings are in ../sac-macura.yml.
 default: &cpu-defaults
   policy: MlpPolicy
   n_timesteps: 20000
@@ -21,7 +21,7 @@ default: &cpu-defaults
   model_retain_epochs: 1
   real_ratio: 0.0
   world_model_kwargs: {ensemble_size: 5, n_elites: 3, hidden_sizes: [200, 200, 200], weight_decays: [2.5e-5, 5.0e-5, 7.5e-5, 1.0e-4]}
-  model_fit_kwargs: {max_gradient_steps: 300}
+  model_fit_kwargs: {max_rows: 76800}
   eval_freq: 2000
   eval_episodes: 5
 
