@@ -141,9 +141,13 @@ def main() -> None:
     parser.add_argument("--label", default="new", help="name of this checkout in the output")
     parser.add_argument("--out", default=None, help="JSON file (default results/perf/profile_<label>.json)")
     parser.add_argument("--json-row", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--report", nargs="+", default=None, metavar="JSON", help="only write --out (.md) from these files")
     args = parser.parse_args()
     if args.json_row:
         print(json.dumps(run_one(args)))
+        return
+    if args.report:
+        write_report([json.loads(Path(path).read_text()) for path in args.report], Path(args.out), sys.argv[1:])
         return
     out = Path(args.out or f"results/perf/profile_{args.label}.json")
     rows = json.loads(out.read_text())["rows"] if out.exists() else []
@@ -166,6 +170,41 @@ def main() -> None:
         if os.environ.get("PYTHONPATH"):
             command = f"PYTHONPATH={os.environ['PYTHONPATH']} {command}"
         _atomic_json(out, {"label": args.label, "command": command, "rows": rows})
+
+
+def write_report(profiles: list[dict[str, Any]], out: Path, argv: list[str]) -> None:
+    """A markdown table per profile (ms per env step of each part) and the ratios the perf issue asks for."""
+    lines = ["# Wall-clock per env step", "", "Report: `python benchmarks/profile_loop.py " + shlex.join(argv) + "`", ""]
+    speeds: dict[str, dict[str, float]] = {}
+    for profile in profiles:
+        lines += [f"## {profile['label']}", "", f"Command: `{profile['command']}`", ""]
+        lines += ["| algo | env steps/s | ms / env step | " + " | ".join(PARTS + ("other",)) + " |"]
+        lines += ["|---|---|---|" + "---|" * (len(PARTS) + 1)]
+        speeds[profile["label"]] = {}
+        for row in profile["rows"]:
+            parts = row["ms_per_env_step"]
+            total = 1000 / row["env_steps_per_second"]
+            speeds[profile["label"]][row["algo"]] = row["env_steps_per_second"]
+            cells = " | ".join(f"{parts.get(part, 0.0):.1f}" for part in PARTS + ("other",))
+            lines.append(f"| {row['algo']} | {row['env_steps_per_second']:.1f} | {total:.1f} | {cells} |")
+        lines.append("")
+        pairs = [("sac-dpc", "sac-mbpo"), ("sac-dpc-m2ac", "sac-m2ac"), ("sac-dpc-macura", "sac-macura")]
+        ratios = [
+            f"{dpc} / {naive} per env step: {speeds[profile['label']][naive] / speeds[profile['label']][dpc]:.2f}"
+            for dpc, naive in pairs
+            if dpc in speeds[profile["label"]] and naive in speeds[profile["label"]]
+        ]
+        lines += [f"- {ratio}" for ratio in ratios] + [""]
+    labels = list(speeds)
+    for before, after in zip(labels, labels[1:], strict=False):
+        common = [algo for algo in speeds[before] if algo in speeds[after]]
+        if common:
+            lines += [f"## {after} / {before}: env steps per second", ""]
+            lines += [f"- {algo}: {speeds[after][algo] / speeds[before][algo]:.2f}x" for algo in common] + [""]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp")
+    tmp.write_text("\n".join(lines))
+    os.replace(tmp, out)
 
 
 def _atomic_json(path: Path, payload: dict[str, Any]) -> None:

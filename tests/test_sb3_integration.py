@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecNormalize
@@ -172,6 +173,21 @@ def test_sacdpc_end_to_end_on_linear(world_model: str, tmp_path) -> None:
     for a, b in zip(agent.world_model.predict(obs, actions), loaded.world_model.predict(obs, actions), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
     assert path.stat().st_size < 2_000_000
+
+
+def test_fused_adam_of_the_zoo_configs_gives_the_plain_updates() -> None:
+    """The configs' fused Adam (a faster kernel on this CPU) makes the same SAC updates as SB3's default Adam."""
+    th.set_num_threads(1)
+    agents = []
+    for optimizer_kwargs in ({}, {"fused": True}):
+        agent = SAC("MlpPolicy", gym.make(LINEAR_ENV_ID), learning_starts=1000, batch_size=64, seed=0, device="cpu",
+                    policy_kwargs={"net_arch": [32, 32], "optimizer_kwargs": optimizer_kwargs})  # fmt: skip
+        agent.learn(200)  # the same buffer: no update before learning_starts
+        agent.train(gradient_steps=20, batch_size=64)
+        agents.append(agent)
+    for plain, fused in zip(agents[0].policy.parameters(), agents[1].policy.parameters(), strict=True):
+        np.testing.assert_allclose(plain.detach().numpy(), fused.detach().numpy(), rtol=1e-4, atol=1e-5)
+    assert any(group.get("fused") for group in agents[1].actor.optimizer.param_groups)
 
 
 def test_rows_since_a_fit_follow_the_ring_buffer() -> None:

@@ -212,6 +212,32 @@ def test_rliable_aggregation_of_synthetic_rows_gives_the_known_iqm(tmp_path) -> 
     assert text.startswith("Sweep: `python -m sb3_dpc.sweep train ...`")
 
 
+def test_in_run_model_error_table_takes_the_evaluation_nearest_each_step(tmp_path) -> None:
+    _synthetic_sweep(tmp_path, {"sac-dpc": [1.0, 2.0], "sac": [0.0, 0.0]})
+    series = {  # seed -> (timesteps, kstep_error_1) of the held-out errors the run logged
+        0: [(2250, 9.0), (9900, 0.5), (20500, 0.25)],
+        1: [(2250, 7.0), (10250, 0.25), (14000, 5.0)],  # no evaluation within 10 % of 20k
+    }
+    for seed, entries in series.items():
+        path = tmp_path / "rows" / f"T-sac-dpc-seed{seed}.json"
+        row = json.loads(path.read_text())
+        row["timing"]["kstep_errors"] = [
+            {"timesteps": step, "model_fitted_at": step - 250, "kstep_error_1": error, "kstep_error_5": 2 * error}
+            for step, error in entries
+        ]
+        path.write_text(json.dumps(row))
+    (group,) = aggregate.group_rows(read_rows(tmp_path))[0]
+    cells = {(e["algo"], e["step"], e["key"]): e for e in aggregate.in_run_model_errors(group, (1000, 10000, 20000))}
+    assert set(cells) == {("sac-dpc", step, key) for step in (10000, 20000) for key in ("kstep_error_1", "kstep_error_5")}
+    assert cells[("sac-dpc", 10000, "kstep_error_1")]["mean"] == pytest.approx(0.375)  # 1000: 2250 is too far
+    assert cells[("sac-dpc", 10000, "kstep_error_5")]["timesteps"] == [9900, 10250]
+    late = cells[("sac-dpc", 20000, "kstep_error_1")]
+    assert late["n_seeds"] == 1 and late["mean"] == 0.25
+    write_report(tmp_path, reps=100, command="python -m sb3_dpc.report X")
+    text = (tmp_path / "report" / "report.md").read_text()
+    assert "| sac-dpc | kstep_error_1 | 0.375 ± 0.12 (2) | 0.25 ± 0 (1) |" in text
+
+
 def test_progress_bar_on_a_terminal(tmp_path) -> None:
     import sys
 

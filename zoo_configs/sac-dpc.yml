@@ -14,7 +14,7 @@ default: &mbpo-defaults
   learning_starts: 5000
   train_freq: 1
   gradient_steps: 20
-  policy_kwargs: {net_arch: [256, 256]}
+  policy_kwargs: {net_arch: [256, 256], optimizer_kwargs: {fused: true}}
   model_train_freq: 250
   rollout_batch_size: 100000
   rollout_schedule: [20, 150, 1, 1]

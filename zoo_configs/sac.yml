@@ -10,7 +10,7 @@ default: &sac-defaults
   learning_starts: 10000
   train_freq: 1
   gradient_steps: 1
-  policy_kwargs: {net_arch: [256, 256]}
+  policy_kwargs: {net_arch: [256, 256], optimizer_kwargs: {fused: true}}
   eval_freq: 5000
   eval_episodes: 5
 

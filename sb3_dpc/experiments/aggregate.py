@@ -16,6 +16,9 @@ import numpy as np
 from rliable import library as rly
 from rliable import metrics
 
+#: env steps of the in-run model-error table (the seed's Table 3 layout)
+IN_RUN_ERROR_STEPS: tuple[int, ...] = (1000, 10000, 20000, 30000)
+
 #: (sac-dpc vs sac-mbpo, and vs the unconfounded reference), the comparisons the issue asks for
 DEFAULT_PAIRS: tuple[tuple[str, str], ...] = (("sac-dpc", "sac-mbpo"), ("sac-dpc", "sac-mbpo-oracle"))
 
@@ -143,3 +146,31 @@ def learning_curves(group: Group, reps: int = 2000, seed: int = 0) -> Curves:
     with _arch_random_state():
         point, interval = rly.get_interval_estimates(curves, iqm_per_step, reps=reps, random_state=np.random.RandomState(seed))
     return Curves(np.array(common), point, interval, dropped)
+
+
+def in_run_model_errors(group: Group, steps: Sequence[int] = IN_RUN_ERROR_STEPS) -> list[dict[str, Any]]:
+    """
+    The seed's Table 3 analogue: the held-out k-step interventional error of each run's world model as the training
+    run logged it (``timing["kstep_errors"]``, see :class:`~sb3_dpc.callbacks.DPCDynamicsCallback`), at the
+    evaluation nearest each of ``steps`` (within 10 % of it, or 500 steps), mean ± std over the seeds that have one.
+
+    :return: one entry per (algo, step, key) with ``mean``, ``std``, ``n_seeds`` and the ``timesteps`` used; algos
+        without a logged series (model-free, or no oracle) are left out
+    """
+    out = []
+    for algo, runs in group.runs.items():
+        series = [row.get("timing", {}).get("kstep_errors") or [] for row in runs]
+        keys = sorted({key for run in series for entry in run for key in entry if key.startswith("kstep_error_")},
+                      key=lambda key: int(key.rsplit("_", 1)[1]))  # fmt: skip
+        for target in steps:
+            nearest = [min(run, key=lambda entry: abs(entry["timesteps"] - target)) for run in series if run]
+            picked = [entry for entry in nearest if abs(entry["timesteps"] - target) <= max(0.1 * target, 500)]
+            for key in keys:
+                values = [entry[key] for entry in picked if key in entry]
+                if values:
+                    out.append({
+                        "algo": algo, "step": target, "key": key, "mean": float(np.mean(values)),
+                        "std": float(np.std(values)), "n_seeds": len(values),
+                        "timesteps": sorted(entry["timesteps"] for entry in picked if key in entry),
+                    })  # fmt: skip
+    return out

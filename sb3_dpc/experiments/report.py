@@ -26,6 +26,7 @@ from sb3_dpc.experiments.aggregate import (
     final_scores,
     group_rows,
     improvement_probabilities,
+    in_run_model_errors,
     iqm_estimates,
     learning_curves,
     performance_profiles,
@@ -74,7 +75,10 @@ def summarise(groups: list[Group], reps: int, seed: int) -> list[dict[str, Any]]
             {"x": x, "y": y, "probability": p, "ci": [low, high]}
             for (x, y), (p, low, high) in improvement_probabilities(scores, DEFAULT_PAIRS, reps, seed).items()
         ]
-        out.append({"env": group.env, "variant": group.variant, "algos": algos, "probability_of_improvement": improvement})
+        out.append({
+            "env": group.env, "variant": group.variant, "algos": algos, "probability_of_improvement": improvement,
+            "in_run_model_error": in_run_model_errors(group),
+        })  # fmt: skip
     return out
 
 
@@ -103,12 +107,38 @@ def markdown(summary: list[dict[str, Any]], left_out: list[dict[str, Any]], comm
                 lines.append(
                     f"| {pair['x']} | {pair['y']} | {pair['probability']:.2f} [{pair['ci'][0]:.2f}, {pair['ci'][1]:.2f}] |"
                 )
+        if entry["in_run_model_error"]:
+            lines += _in_run_table(entry["in_run_model_error"])
         lines.append("")
     if left_out:
         lines += ["Cells left out of the aggregates:", ""]
         lines += [f"- {row['cell']}: {row['left_out']}" for row in left_out]
         lines.append("")
     return "\n".join(lines)
+
+
+def _in_run_table(errors: list[dict[str, Any]]) -> list[str]:
+    """The seed's Table 3 layout: algo x env steps, the held-out k-step errors the runs logged."""
+    steps = sorted({e["step"] for e in errors})
+    keys = sorted({e["key"] for e in errors}, key=lambda key: int(key.rsplit("_", 1)[1]))
+    cells = {(e["algo"], e["step"], e["key"]): e for e in errors}
+    lines = [
+        "",
+        "World-model error inside the runs (seed Table 3 analogue): held-out interventional MSE against the oracle, "
+        "the model of the previous fit from the real states since, at the logged evaluation nearest each step; mean "
+        "± std over seeds (seeds). Keys: " + ", ".join(f"`{key}`" for key in keys) + ".",
+        "",
+        "| algo | key | " + " | ".join(str(step) for step in steps) + " |",
+        "|---|---|" + "---|" * len(steps),
+    ]
+    for algo in dict.fromkeys(e["algo"] for e in errors):
+        for key in keys:
+            row = [
+                f"{c['mean']:.4g} ± {c['std']:.2g} ({c['n_seeds']})" if (c := cells.get((algo, step, key))) else "–"
+                for step in steps
+            ]
+            lines.append(f"| {algo} | {key} | " + " | ".join(row) + " |")
+    return lines
 
 
 def plot_learning_curves(groups: list[Group], reps: int, seed: int) -> tuple[Figure, dict[str, dict[str, int]]]:

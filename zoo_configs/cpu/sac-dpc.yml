@@ -12,7 +12,7 @@ default: &cpu-defaults
   learning_starts: 2000
   train_freq: 1
   gradient_steps: 5
-  policy_kwargs: {net_arch: [256, 256]}
+  policy_kwargs: {net_arch: [256, 256], optimizer_kwargs: {fused: true}}
   model_train_freq: 250
   rollout_batch_size: 5000
   rollout_schedule: [2, 10, 1, 1]

@@ -10,7 +10,7 @@ default: &cpu-sac
   learning_starts: 2000
   train_freq: 1
   gradient_steps: 1
-  policy_kwargs: {net_arch: [256, 256]}
+  policy_kwargs: {net_arch: [256, 256], optimizer_kwargs: {fused: true}}
   eval_freq: 2000
   eval_episodes: 5
 

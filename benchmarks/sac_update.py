@@ -1,0 +1,98 @@
+"""
+What makes SB3's SAC gradient step cheaper on this CPU without changing the algorithm: torch threads, Adam's
+implementation (``foreach`` / ``fused``), ``torch.compile`` of the actor and the critics, flushing denormals. One
+SAC gradient step = SB3's ``SAC.train(gradient_steps=1)`` at the cpu preset's sizes (batch 256, two 256 x 256
+critics, Hopper's spaces), timed over ``--steps`` steps after a warm-up, each variant in a fresh process;
+``--repeats`` rounds over all variants (interleaved, so a slow spell of the machine hits every variant), the table
+gives the median.
+
+    python benchmarks/sac_update.py --out results/perf/sac_update.md
+"""
+
+import argparse
+import json
+import os
+import shlex
+import statistics
+import subprocess
+import sys
+import time
+
+VARIANTS = {
+    "plain, 1 thread": {"threads": 1},
+    "plain, 2 threads": {"threads": 2},
+    "Adam foreach, 1 thread": {"threads": 1, "optimizer_kwargs": {"foreach": True}},
+    "Adam fused, 1 thread": {"threads": 1, "optimizer_kwargs": {"fused": True}},
+    "Adam fused, 2 threads": {"threads": 2, "optimizer_kwargs": {"fused": True}},
+    "flush denormals, 1 thread": {"threads": 1, "flush_denormal": True},
+    "torch.compile (actor, critics), 1 thread": {"threads": 1, "compile": True},
+}
+
+
+def time_variant(variant: dict, steps: int) -> dict:
+    """ms per SAC gradient step of one variant (in this process)."""
+    import gymnasium as gym
+    import torch as th
+    from stable_baselines3 import SAC
+
+    import sb3_dpc  # noqa: F401  (registers the envs)
+
+    th.set_num_threads(variant["threads"])
+    if variant.get("flush_denormal"):
+        th.set_flush_denormal(True)
+    policy_kwargs = {"net_arch": [256, 256], "optimizer_kwargs": variant.get("optimizer_kwargs", {})}
+    agent = SAC("MlpPolicy", gym.make("ConfoundedHopper-v0"), batch_size=256, learning_starts=0, seed=0,
+                policy_kwargs=policy_kwargs, device="cpu")  # fmt: skip
+    agent.learn(300)
+    start = time.perf_counter()
+    if variant.get("compile"):
+        for module in (agent.actor, agent.critic, agent.critic_target):
+            module.compile()
+    agent.train(gradient_steps=20, batch_size=256)  # warm-up (and compilation)
+    warm_up = time.perf_counter() - start
+    start = time.perf_counter()
+    agent.train(gradient_steps=steps, batch_size=256)
+    return {"ms_per_step": 1000 * (time.perf_counter() - start) / steps, "warm_up_seconds": warm_up}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=500)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--out", default="results/perf/sac_update.md")
+    parser.add_argument("--variant", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.variant is not None:
+        print(json.dumps(time_variant(VARIANTS[args.variant], args.steps)))
+        return
+    lines = [
+        "# One SAC gradient step (SB3 SAC.train, batch 256, 2 x 256 x 256 critics, Hopper), ms",
+        "",
+        "Command: `python benchmarks/sac_update.py " + shlex.join(sys.argv[1:]) + "`",
+        "",
+        f"| variant | ms per gradient step (median of {args.repeats}) | / plain 1 thread | all runs | warm-up s |",
+        "|---|---|---|---|---|",
+    ]
+    runs: dict[str, list[dict]] = {name: [] for name in VARIANTS}
+    for _ in range(args.repeats):
+        for name, variant in VARIANTS.items():
+            env = dict(os.environ, OMP_NUM_THREADS=str(variant["threads"]))
+            worker = [sys.executable, __file__, "--variant", name, "--steps", str(args.steps)]
+            output = subprocess.run(worker, check=True, stdout=subprocess.PIPE, text=True, env=env).stdout
+            runs[name].append(json.loads(output.strip().splitlines()[-1]))
+            print(name, runs[name][-1], flush=True)
+    medians = {name: statistics.median(run["ms_per_step"] for run in results) for name, results in runs.items()}
+    for name, results in runs.items():
+        every = ", ".join(f"{run['ms_per_step']:.2f}" for run in results)
+        warm_up = statistics.median(run["warm_up_seconds"] for run in results)
+        lines.append(
+            f"| {name} | {medians[name]:.2f} | {medians[name] / medians['plain, 1 thread']:.2f} | {every} | {warm_up:.1f} |"
+        )
+    tmp = f"{args.out}.tmp"
+    with open(tmp, "w") as handle:
+        handle.write("\n".join(lines) + "\n")
+    os.replace(tmp, args.out)
+
+
+if __name__ == "__main__":
+    main()
