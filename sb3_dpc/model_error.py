@@ -254,6 +254,21 @@ def markdown_report(
                     versus = f" ({dpc['mse_mean'] / adjusted['mse_mean']:.2f})" if adjusted else ""
                     text.append(f"{ratio:.2f}{removed}{versus}")
                 lines.append(f"| {n} ({h}) | " + " | ".join(text) + " |")
+            pairs = [
+                (index[(t, structure, "dpc", n, h)]["mse_mean"], index[(t, structure, "naive", n, h)]["mse_mean"])
+                for n, h in _cells(n_steps, horizons, grid)
+                for t in tasks
+                if (t, structure, "dpc", n, h) in index and (t, structure, "naive", n, h) in index
+            ]
+            below = sum(dpc < naive for dpc, naive in pairs)
+            lines += ["", f"DPC below naive in {below} of {len(pairs)} cells ({100 * below / max(len(pairs), 1):.0f} %)."]
+        lines += ["", "Reward MSE (mean over seeds) of the same rollouts:", ""]
+        lines += ["| model | env steps (horizon) | " + " | ".join(tasks) + " |", "|---|---|" + "---|" * len(tasks)]
+        for model in models:
+            for n, h in _cells(n_steps, horizons, grid):
+                cells = [index.get((t, structure, model, n, h)) for t in tasks]
+                text = [f"{c['reward_mse_mean']:.4g}" if c else "–" for c in cells]
+                lines.append(f"| {model} | {n} ({h}) | " + " | ".join(text) + " |")
         lines.append("")
     return "\n".join(lines)
 

@@ -155,3 +155,17 @@ def test_bridge_and_naive_on_the_analytic_env(kappa: float) -> None:
         # No reflex: both are unbiased, agree with each other and with the closed form.
         assert errors["naive"] < 0.05 and errors["dpc"] < 0.1
         assert float(((predictions["naive"] - predictions["dpc"]) ** 2).mean()) < 0.1
+
+
+def test_markdown_report_counts_the_cells_dpc_wins_and_lists_reward_errors() -> None:
+    def cell(task: str, model: str, mse: float, reward: float) -> dict:
+        return {"task": task, "confounding": "paper", "model": model, "n_steps": 1000, "horizon": 1, "mse_mean": mse,
+                "mse_std": 0.0, "mse_standardised_mean": mse, "reward_mse_mean": reward, "truth_floor": 0.0,
+                "floor_standardised": 0.0, "protocol": "monte_carlo"}  # fmt: skip
+
+    aggregates = [cell("A", "naive", 2.0, 0.5), cell("A", "dpc", 1.0, 0.25), cell("A", "oracle", 0.5, 0.125)]
+    aggregates += [cell("B", "naive", 1.0, 0.5), cell("B", "dpc", 3.0, 0.75)]
+    text = model_error.markdown_report(aggregates, [1000], [1])
+    assert "| 1000 (1) | 0.50 / 0.67 | 3.00 |" in text  # ratio / share of (naive - oracle) removed; B has no oracle
+    assert "DPC below naive in 1 of 2 cells (50 %)." in text
+    assert "| dpc | 1000 (1) | 0.25 | 0.75 |" in text

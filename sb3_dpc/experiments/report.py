@@ -216,9 +216,11 @@ def write_report(
         cell_row for row in rows if row["kind"] == "model_error" and row["status"] == "done" for cell_row in row["rows"]
     ]
     if model_rows:
-        tables = markdown_report(
-            aggregate(model_rows), sorted({r["n_steps"] for r in model_rows}), sorted({r["horizon"] for r in model_rows})
-        )
+        aggregates = aggregate(model_rows)
+        n_steps, horizons = sorted({r["n_steps"] for r in model_rows}), sorted({r["horizon"] for r in model_rows})
+        tables = markdown_report(aggregates, n_steps, horizons)
+        if len(n_steps) == len(horizons) > 1:  # the seed's paired layout above; every (size, horizon) pair too
+            tables += "\n## Every (env steps, horizon) pair\n\n" + markdown_report(aggregates, n_steps, horizons, grid=True)
         failed = [
             f"- {row['cell']}: failed: {row.get('error', '')}"
             for row in rows
