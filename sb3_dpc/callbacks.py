@@ -151,7 +151,6 @@ class DPCDynamicsCallback(BaseCallback):
         self.n_skipped_fits = 0
         self.kstep_errors: list[dict[str, float]] = []
         self._last_fit_step: int | None = None
-        self._fit_position: int | None = None  # the real buffer's write position at the last fit
 
     def _init_callback(self) -> None:
         buffer = self.model.replay_buffer
@@ -208,16 +207,16 @@ class DPCDynamicsCallback(BaseCallback):
         if not self._enough_data(buffer):
             return
         held_out = None
-        if self.oracle_env is not None and self._fit_position is not None and (self.n_fits - 1) % self.kstep_eval_freq == 0:
+        if self.oracle_env is not None and self._last_fit_step is not None and (self.n_fits - 1) % self.kstep_eval_freq == 0:
             # the model in use since the last fit, from the real states that arrived since (it was not fitted on them)
-            held_out = self.kstep_interventional_error(buffer, self._rows_since(buffer, self._fit_position))
+            written = min((self.num_timesteps - self._last_fit_step) // buffer.n_envs, buffer.buffer_size)
+            held_out = self.kstep_interventional_error(buffer, self._rows_since(buffer, written))
         if held_out:
             self.kstep_errors.append(
                 {"timesteps": self.num_timesteps, "model_fitted_at": self._last_fit_step}
                 | {f"kstep_error_{k}": error for k, error in held_out.items()}
             )
         self._last_fit_step = self.num_timesteps
-        self._fit_position = buffer.pos
         real = buffer.real_transitions()
         start = time.perf_counter()
         stats = self.world_model.fit(real, **self.fit_kwargs)
@@ -256,10 +255,9 @@ class DPCDynamicsCallback(BaseCallback):
         self.logger.dump(self.num_timesteps)
 
     @staticmethod
-    def _rows_since(buffer: ProxyReplayBuffer, position: int) -> np.ndarray:
-        """Flat row indices (as in ``real_transitions``) of the real rows written since the buffer was at ``position``."""
-        written = (buffer.pos - position) % buffer.buffer_size
-        slots = (position + np.arange(written)) % buffer.buffer_size
+    def _rows_since(buffer: ProxyReplayBuffer, written: int) -> np.ndarray:
+        """Flat row indices (as in ``real_transitions``) of the last ``written`` slots the real buffer wrote."""
+        slots = (buffer.pos - written + np.arange(written)) % buffer.buffer_size
         return (slots[:, None] * buffer.n_envs + np.arange(buffer.n_envs)).ravel()
 
     def kstep_interventional_error(self, buffer: ProxyReplayBuffer, rows: np.ndarray | None = None) -> dict[int, float]:

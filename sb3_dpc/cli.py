@@ -1,8 +1,10 @@
 """Argument parsing shared by the entry points: argparse whose errors are one line and exit with status 2."""
 
 import argparse
+import math
 import os
 import sys
+from pathlib import Path
 from typing import NoReturn
 
 
@@ -15,8 +17,13 @@ class OneLineArgumentParser(argparse.ArgumentParser):
 
 
 def available_cores() -> int:
-    """The CPU cores this process may run on (its affinity mask where the OS has one)."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    """The CPU cores this process may use: its affinity mask where the OS has one, capped by a cgroup v2 CPU quota."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    try:
+        quota, period = Path("/sys/fs/cgroup/cpu.max").read_text().split()
+    except (OSError, ValueError):  # no cgroup v2 CPU controller here
+        return cores
+    return cores if quota == "max" else max(1, min(cores, math.ceil(int(quota) / int(period))))
 
 
 def positive_int(text: str) -> int:

@@ -179,6 +179,9 @@ def _check_mapping_keys(params: dict[str, Any], algo: str, where: str) -> None:
         unknown = sorted(set(params.get(key) or {}) - set(names))
         if unknown:
             raise ValueError(f"unknown {key} {unknown} in {where} for {algo}; allowed: {names}")
+    for name, value in (params.get("model_fit_kwargs") or {}).items():
+        if value is not None and not (_is_int(value) and value >= 1):
+            raise ValueError(f"model_fit_kwargs {name} in {where} for {algo} must be an integer >= 1 or null, got {value!r}")
 
 
 def _check_run_wrappers(params: dict[str, Any], algo: str, where: str, fail: Callable[[str, str], None]) -> None:

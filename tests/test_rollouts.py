@@ -21,6 +21,7 @@ from sb3_dpc.rollouts import (
     one_vs_rest_kl,
     pairwise_geometric_jsd,
 )
+from sb3_dpc.rollouts.base import ROLLOUT_PROXY_SAMPLES
 from sb3_dpc.run import WORLD_MODEL_FILE, load_run, train
 from sb3_dpc.world_models import WorldModel
 
@@ -50,8 +51,9 @@ class DisagreementModel:
         self.disagreement = disagreement
 
     def member_predictions(
-        self, obs: np.ndarray, action: np.ndarray, rng: np.random.Generator, proxy_samples: int | None = None
+        self, obs: np.ndarray, action: np.ndarray, rng: np.random.Generator, proxy_samples: int | None
     ) -> tuple:
+        assert proxy_samples == ROLLOUT_PROXY_SAMPLES  # the hosts' one shared w draw per row
         ids, steps = obs[:, 0].astype(int), obs[:, 2].astype(int)
         d = np.asarray(self.disagreement(ids, steps), dtype=np.float32)
         mean = np.zeros((2, len(obs), 4), np.float32)

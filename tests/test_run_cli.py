@@ -36,7 +36,7 @@ def _argv(env: str, algo: str, tmp_path, n: int = 300, extra_params: tuple[str, 
     params = TINY + ([] if ALGOS[algo].world_model is None else TINY_MODEL_BASED) + list(extra_params)
     return [
         "--env", env, "--algo", algo, "-n", str(n), "-f", str(tmp_path / "logs"), "-tb", str(tmp_path / "tb"),
-        "--eval-freq", "150", "--eval-episodes", "1", "--no-progress", "--verbose", "0", "--preset", "cpu",
+        "--eval-freq", "150", "--eval-episodes", "1", "--no-progress", "--verbose", "0", "--preset", "cpu", "--threads", "1",
         "-params", *params,
     ]  # fmt: skip
 
@@ -121,6 +121,7 @@ BAD_INPUT = [
     (["-params", "learning_rate:abc"], "learning_rate in -params must be a number > 0, got 'abc'"),
     (["-params", "world_model_kwargs:{bogus: 1}"], "unknown world_model_kwargs ['bogus'] in -params for sac-dpc; allowed:"),
     (["-params", "model_fit_kwargs:{bogus: 1}"], "allowed: ['max_epochs', 'max_gradient_steps', 'max_rows']"),
+    (["-params", "model_fit_kwargs:{max_rows: 7.68e4}"], "model_fit_kwargs max_rows in -params for sac-dpc must be an int"),
     (["-params", "policy_kwargs:{bogus: 1}"], "cannot build sac-dpc from these hyperparameters"),
     (["-params", "batch_size:1.5"], "batch_size in -params must be an integer >= 1"),
     (["-params", "n_envs:0"], "n_envs in -params must be an integer >= 1"),

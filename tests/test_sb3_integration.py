@@ -190,10 +190,22 @@ def test_fused_adam_of_the_zoo_configs_gives_the_plain_updates() -> None:
     assert any(group.get("fused") for group in agents[1].actor.optimizer.param_groups)
 
 
+def test_held_out_oracle_error_every_kstep_eval_freq_fits() -> None:
+    """With kstep_eval_freq 2 the models of fits 1 and 3 are evaluated, just before fits 2 and 4."""
+    th.set_num_threads(1)
+    env = make_vec_env(LINEAR_ENV_ID, n_envs=1, seed=0)
+    agent = SACDPC("MlpPolicy", env, world_model="naive", oracle_env=gym.make(LINEAR_ENV_ID), seed=0, kstep_eval_freq=2,
+                   device="cpu", **TINY_AGENT)  # fmt: skip
+    agent.learn(400)  # fits at 100, 200, 300, 400
+    errors = agent.dynamics_callback.kstep_errors
+    assert [(e["timesteps"], e["model_fitted_at"]) for e in errors] == [(200, 100), (400, 300)]
+
+
 def test_rows_since_a_fit_follow_the_ring_buffer() -> None:
-    buffer = SimpleNamespace(pos=2, buffer_size=5, n_envs=2)  # written slots 3, 4, 0, 1 since position 3
-    np.testing.assert_array_equal(DPCDynamicsCallback._rows_since(buffer, 3), [6, 7, 8, 9, 0, 1, 2, 3])
-    assert len(DPCDynamicsCallback._rows_since(buffer, 2)) == 0
+    buffer = SimpleNamespace(pos=2, buffer_size=5, n_envs=2)  # the last 4 slots written: 3, 4, 0, 1
+    np.testing.assert_array_equal(DPCDynamicsCallback._rows_since(buffer, 4), [6, 7, 8, 9, 0, 1, 2, 3])
+    assert len(DPCDynamicsCallback._rows_since(buffer, 0)) == 0
+    assert sorted(DPCDynamicsCallback._rows_since(buffer, 5)) == list(range(10))  # a whole turn: every row
 
 
 def test_model_vec_env_vecenv_contract() -> None:

@@ -180,6 +180,9 @@ def test_optimize_shares_one_study_and_writes_the_best_yaml(tmp_path) -> None:
     assert {"learning_rate", "gamma", "batch_size", "model_train_freq", "rollout_batch_size", "real_ratio"} <= set(section)
     assert section["rollout_schedule"][:3] == [0, 1, 1] and 1 <= section["rollout_schedule"][3] <= 15
     assert {"ensemble_size", "n_elites", "n_proxy_samples", "hidden_sizes"} <= set(section["world_model_kwargs"])
+    # a sampled rows budget (the same work for either model's minibatch) beside the config's own fit kwargs
+    fit_kwargs = section["model_fit_kwargs"]
+    assert fit_kwargs["max_rows"] in (25_600, 76_800, 256_000) and fit_kwargs["max_epochs"] == 2
     th.set_num_threads(1)
     second = [*argv, "--n-jobs", "2", "--pruner", "halving"]  # the last --pruner wins
     assert run.main(second) == 0

@@ -483,8 +483,9 @@ class WorldModel(ABC):
         """
         obs_t, action_t, single = self._as_tensors(obs, action)
         steps = []
-        for first in range(0, max(obs_t.shape[0], 1), self._prediction_chunk_rows()):
-            chunk = slice(first, first + self._prediction_chunk_rows())
+        chunk_rows = self._prediction_chunk_rows(proxy_samples=1)  # one draw per row
+        for first in range(0, max(obs_t.shape[0], 1), chunk_rows):
+            chunk = slice(first, first + chunk_rows)
             step = self._sample(obs_t[chunk], action_t[chunk], rng)
             step[:, : self.obs_dim] += obs_t[chunk]
             steps.append(step)

@@ -72,8 +72,10 @@ def sample_model_params(trial: optuna.Trial, algo: str, config: dict[str, Any]) 
     if spec.world_model == "dpc":
         world_model_kwargs["n_proxy_samples"] = trial.suggest_categorical("n_proxy_samples", [8, 16, 32])
     params["world_model_kwargs"] = world_model_kwargs
-    fit_steps = trial.suggest_categorical("max_gradient_steps", [100, 300, 1000])
-    params["model_fit_kwargs"] = {**(config.get("model_fit_kwargs") or {}), "max_gradient_steps": fit_steps}
+    # a budget in rows seen (the cpu presets' unit): the same work for the bridge's and the naive model's minibatches
+    fit_rows = trial.suggest_categorical("max_rows", [25_600, 76_800, 256_000])
+    fit_kwargs = {key: value for key, value in (config.get("model_fit_kwargs") or {}).items() if key != "max_gradient_steps"}
+    params["model_fit_kwargs"] = {**fit_kwargs, "max_rows": fit_rows}
     if spec.rollout_strategy == "mbpo":
         e0, e1, k0, _ = config.get("rollout_schedule", (20, 100, 1, 1))
         params["rollout_schedule"] = [e0, e1, k0, trial.suggest_int("max_rollout_horizon", max(k0, 1), 15)]
@@ -176,6 +178,8 @@ def optimize(
         sampled = sample_params(trial, algo, config, action_dim)
         trial.set_user_attr("hyperparams", sampled)
         trial_config = {**config, **sampled}
+        if "policy_kwargs" in sampled:  # the sampled net_arch etc. on top of the config's (e.g. its fused Adam)
+            trial_config["policy_kwargs"] = {**(config.get("policy_kwargs") or {}), **sampled["policy_kwargs"]}
         check_values(trial_config, algo, f"trial {trial.number}")
         eval_env = make_envs(env_id, n_eval_envs, seed + 1000, config["env_kwargs"], deployment=True, vec_env=vec_env,
                              normalize=config.get("normalize"), frame_stack=config.get("frame_stack"))  # fmt: skip
