@@ -4,6 +4,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch as th
+from agents import TINY_SAC
 from gymnasium import spaces
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -217,11 +218,7 @@ def test_strategy_arguments_are_validated() -> None:
 
 
 TINY = {
-    "learning_starts": 100,
-    "batch_size": 32,
-    "buffer_size": 2000,
-    "gradient_steps": 1,
-    "policy_kwargs": {"net_arch": [16, 16]},
+    **TINY_SAC,
     "model_train_freq": 100,
     "rollout_batch_size": 50,
     "epoch_length": 100,

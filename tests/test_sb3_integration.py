@@ -5,6 +5,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from agents import TINY_SAC
 from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
@@ -21,11 +22,7 @@ from sb3_dpc.vec_env import ModelVecEnv
 
 TINY_MODEL = {"ensemble_size": 2, "n_elites": 1, "hidden_sizes": [16, 16], "weight_decays": [0.0, 0.0, 0.0]}
 TINY_AGENT = {
-    "learning_starts": 100,
-    "batch_size": 32,
-    "buffer_size": 2000,
-    "gradient_steps": 1,
-    "policy_kwargs": {"net_arch": [16, 16]},
+    **TINY_SAC,
     "model_train_freq": 100,
     "rollout_batch_size": 50,
     "rollout_schedule": [0, 1, 1, 3],

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import ray
 import yaml
+from agents import TINY_SAC
 from terminal import run_in_terminal
 
 from sb3_dpc.experiments import aggregate
@@ -15,13 +16,7 @@ from sb3_dpc.experiments.sweep import GRID_FILE, read_rows, run_sweep
 from sb3_dpc.experiments.sweep_cli import main as sweep_main
 from sb3_dpc.model_error import run_benchmark
 
-TINY = {
-    "learning_starts": 100,
-    "batch_size": 32,
-    "buffer_size": 2000,
-    "gradient_steps": 1,
-    "policy_kwargs": {"net_arch": [16, 16]},
-}
+TINY = TINY_SAC
 TINY_MODEL_BASED = {
     "model_train_freq": 100,
     "rollout_batch_size": 40,
