@@ -4,7 +4,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch as th
-from agents import TINY_SAC
+from agents import tiny_sac
 from gymnasium import spaces
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -218,7 +218,7 @@ def test_strategy_arguments_are_validated() -> None:
 
 
 TINY = {
-    **TINY_SAC,
+    **tiny_sac(),
     "model_train_freq": 100,
     "rollout_batch_size": 50,
     "epoch_length": 100,

@@ -5,7 +5,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from agents import TINY_SAC
+from agents import tiny_sac
 from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
@@ -22,7 +22,7 @@ from sb3_dpc.vec_env import ModelVecEnv
 
 TINY_MODEL = {"ensemble_size": 2, "n_elites": 1, "hidden_sizes": [16, 16], "weight_decays": [0.0, 0.0, 0.0]}
 TINY_AGENT = {
-    **TINY_SAC,
+    **tiny_sac(),
     "model_train_freq": 100,
     "rollout_batch_size": 50,
     "rollout_schedule": [0, 1, 1, 3],

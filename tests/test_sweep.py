@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import ray
 import yaml
-from agents import TINY_SAC
+from agents import tiny_sac
 from terminal import run_in_terminal
 
 from sb3_dpc.experiments import aggregate
@@ -16,7 +16,7 @@ from sb3_dpc.experiments.sweep import GRID_FILE, read_rows, run_sweep
 from sb3_dpc.experiments.sweep_cli import main as sweep_main
 from sb3_dpc.model_error import run_benchmark
 
-TINY = TINY_SAC
+TINY = tiny_sac()
 TINY_MODEL_BASED = {
     "model_train_freq": 100,
     "rollout_batch_size": 40,
