@@ -72,6 +72,7 @@ def run_benchmark(
     progress: bool = True,
     protocol: str = "monte_carlo",
     n_rollouts: int = 32,
+    variants: dict[str, tuple[str, dict[str, Any]]] | None = None,
 ) -> list[dict[str, Any]]:
     """
     Run the benchmark grid; returns one row per (task, confounding, model, n_steps, horizon, seed).
@@ -80,11 +81,16 @@ def run_benchmark(
         "adjusted" "naive"'s updated by its own)
     :param protocol: "monte_carlo" or "mean" (:func:`sb3_dpc.evaluation.kstep_error`)
     :param n_rollouts: sampled model rollouts per start under "monte_carlo"
+    :param variants: further models by label: label -> (one of "naive", "adjusted", "dpc", its kwargs on top of that
+        model's ``model_kwargs``), fitted on the confounded data; a label may then appear in ``models``
     """
-    env_kwargs, model_kwargs = env_kwargs or {}, model_kwargs or {}
-    unknown = sorted(set(models) - set(MODELS))
+    env_kwargs, model_kwargs, variants = env_kwargs or {}, model_kwargs or {}, variants or {}
+    for label, (kind, _) in variants.items():
+        if label in MODELS or kind not in ("naive", "adjusted", "dpc"):
+            raise ValueError(f"variant {label!r}: the label must not be one of {MODELS} and its model one of naive, adjusted, dpc (got {kind!r})")
+    unknown = sorted(set(models) - set(MODELS) - set(variants))
     if unknown:
-        raise ValueError(f"unknown model(s) {unknown}; allowed: {MODELS}")
+        raise ValueError(f"unknown model(s) {unknown}; allowed: {MODELS} or a variant's label")
     for structure in confoundings:
         if structure not in CONFOUNDING_STRUCTURES:
             raise ValueError(f"confounding must be one of {CONFOUNDING_STRUCTURES}, got {structure!r}")
@@ -110,10 +116,11 @@ def run_benchmark(
                     obs_dim, action_dim = env.observation_space.shape[0], env.action_space.shape[0]
                     proxy_dim = data["confounded"].transitions.proxy_w.shape[1]
                     for model_name in models:
-                        kind = "naive" if model_name == "oracle" else model_name
+                        kind, extra = variants.get(model_name, ("naive" if model_name == "oracle" else model_name, {}))
                         kwargs = model_kwargs.get(kind, {})
                         if kind == "adjusted":
                             kwargs = {**model_kwargs.get("naive", {}), **kwargs}
+                        kwargs = {**kwargs, **extra}
                         source = data["unconfounded" if model_name == "oracle" else "confounded"].transitions
                         for n in n_steps:
                             bar.set_postfix_str(f"{task} {structure} seed={seed} {model_name} n={n}")

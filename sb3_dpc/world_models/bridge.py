@@ -98,6 +98,7 @@ class BridgeWorldModel(WorldModel):
         proxy_sampler_kwargs: dict[str, Any] | None = None,
         discrete_action: bool = False,
         warm_start_steps: int = 500,
+        regression_weight: float = 0.0,
         holdout_ratio: float = 0.2,
         max_holdout: int = 5000,
         patience: int = 5,
@@ -140,6 +141,8 @@ class BridgeWorldModel(WorldModel):
             raise ValueError(f"n_proxy_samples must be >= 1, got {n_proxy_samples}")
         if warm_start_steps < 0:
             raise ValueError(f"warm_start_steps must be >= 0, got {warm_start_steps}")
+        if not regression_weight >= 0:
+            raise ValueError(f"regression_weight must be >= 0, got {regression_weight}")
         self.proxy_w_dim = proxy_w_dim
         self.proxy_z_dim = proxy_z_dim
         self.statistic = statistic
@@ -149,6 +152,7 @@ class BridgeWorldModel(WorldModel):
         self.proxy_sampler_kwargs = proxy_sampler_kwargs
         self.discrete_action = discrete_action
         self.warm_start_steps = warm_start_steps
+        self.regression_weight = regression_weight
         self.gradient_steps_done = 0
         self.proxy_w_sampler = make_proxy_sampler(proxy_sampler, **(proxy_sampler_kwargs or {}))
         self._setup_model()
@@ -233,6 +237,8 @@ class BridgeWorldModel(WorldModel):
                 kernel = self._kernel(train["instruments"][rows])
             # seed eq. 9 + eq. 24 per member (U- or V-statistic), plus the l2 term
             member_losses = mmr_loss(residuals, kernel, self.statistic)
+            if self.regression_weight > 0:
+                member_losses = member_losses + self.regression_weight * (residuals**2).sum(dim=2).mean(dim=1)
         self.gradient_steps_done += 1
         return member_losses.sum() + self.network.weight_decay_loss(), member_losses
 
@@ -245,7 +251,11 @@ class BridgeWorldModel(WorldModel):
         return holdout["targets"] - predictions
 
     def _holdout_loss(self, holdout: TensorDict) -> th.Tensor:
-        return mmr_loss(self._holdout_residuals(holdout), holdout["kernels"], "U").mean(dim=1)
+        residuals = self._holdout_residuals(holdout)
+        loss = mmr_loss(residuals, holdout["kernels"], "U").mean(dim=1)
+        if self.regression_weight > 0:
+            loss = loss + self.regression_weight * (residuals**2).sum(dim=3).mean(dim=(1, 2))
+        return loss
 
     @th.no_grad()
     def _finish_fit(self, holdout: TensorDict) -> None:

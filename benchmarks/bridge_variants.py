@@ -1,0 +1,122 @@
+"""
+Bridge estimator variants side by side: the k-step interventional error of bridge models with different
+constructor kwargs, beside naive / adjusted / oracle fitted on the same data (one data set and one oracle truth
+per cell and seed). Resumable: (cell, seed) pairs already in ``--json`` are skipped.
+
+    python benchmarks/bridge_variants.py --cells HalfCheetah: Swimmer: Hopper:proxy_noise=1.0 \\
+        --variants 'mmr=' 'anchor 0.1=regression_weight:0.1' --seeds 0 1 2 \\
+        --json results/model_error/bridge_variants.json --markdown results/model_error/bridge_variants.md
+
+A variant is ``label=key:value,key:value`` (the kwargs on top of the benchmark's CPU scale, ``CPU_MODEL_KWARGS``;
+an empty list is the default bridge); a cell is ``Task:key=value,...`` (env kwargs).
+"""
+
+import argparse
+import json
+import shlex
+import sys
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+
+from sb3_dpc.model_error import CPU_MODEL_KWARGS, run_benchmark
+from sb3_dpc.utils import atomic_write_json, atomic_write_text, parse_key_values
+
+
+def parse_cell(text: str) -> tuple[str, dict[str, Any]]:
+    """``Task:key=value,key=value`` -> (task, env kwargs)."""
+    task, _, rest = text.partition(":")
+    pairs = [item.replace("=", ":", 1) for item in rest.split(",") if item]
+    return task, parse_key_values(pairs, "--cells")
+
+
+def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
+    """``label=key:value,key:value`` -> (label, bridge kwargs)."""
+    label, sep, rest = text.partition("=")
+    if not sep or not label:
+        raise SystemExit(f"--variants: expected 'label=key:value,...', got {text!r}")
+    return label, parse_key_values([item for item in rest.split(",") if item], "--variants")
+
+
+def markdown(rows: list[dict[str, Any]], command: str, horizons: list[int]) -> str:
+    cells = list(dict.fromkeys(r["cell"] for r in rows))
+    models = list(dict.fromkeys(r["model"] for r in rows))
+    values: dict[tuple[str, str, int], list[float]] = defaultdict(list)
+    naive: dict[tuple[str, int, int], float] = {}
+    for r in rows:
+        values[(r["cell"], r["model"], r["horizon"])].append(r["mse_standardised"])
+        if r["model"] == "naive":
+            naive[(r["cell"], r["horizon"], r["seed"])] = r["mse_standardised"]
+    ratios: dict[tuple[str, str, int], list[float]] = defaultdict(list)
+    for r in rows:
+        if (base := naive.get((r["cell"], r["horizon"], r["seed"]))) is not None:
+            ratios[(r["cell"], r["model"], r["horizon"])].append(r["mse_standardised"] / base)
+    seeds = sorted({r["seed"] for r in rows})
+    lines = [
+        "# Bridge estimator variants",
+        "",
+        f"Command: `{command}`",
+        "",
+        f"k-step interventional MSE in standardised units (Monte-Carlo protocol), mean over seeds {seeds}; in brackets the "
+        "mean over seeds of the per-seed ratio to naive. CPU scale: 5 members, 3 elites, 3 × 200, ≤ 1500 gradient steps, "
+        "patience 10 epochs (not counted during the bridge's warm start).",
+    ]
+    for horizon in horizons:
+        lines += ["", f"## {horizon}-step", "", "| model | " + " | ".join(cells) + " |", "|---|" + "---|" * len(cells)]
+        for model in models:
+            text = []
+            for cell in cells:
+                vals, rat = values.get((cell, model, horizon)), ratios.get((cell, model, horizon))
+                text.append(f"{np.mean(vals):.4f} ({np.mean(rat):.2f})" if vals and rat else (f"{np.mean(vals):.4f}" if vals else "–"))
+            lines.append(f"| {model} | " + " | ".join(text) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--cells", nargs="+", required=True, help="Task:key=value,... (env kwargs per cell)")
+    parser.add_argument("--variants", nargs="+", required=True, help="label=key:value,... (bridge kwargs per variant)")
+    parser.add_argument("--baselines", nargs="*", default=["naive", "adjusted", "oracle"])
+    parser.add_argument("--n-steps", type=int, default=10000)
+    parser.add_argument("--horizons", nargs="+", type=int, default=[1, 5])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0])
+    parser.add_argument("--json", required=True)
+    parser.add_argument("--markdown", required=True)
+    args = parser.parse_args(argv)
+    th.set_num_threads(1)
+    variants = {label: ("dpc", kwargs) for label, kwargs in map(parse_variant, args.variants)}
+    path = Path(args.json)
+    rows: list[dict[str, Any]] = json.loads(path.read_text()) if path.exists() else []
+    done = {(r["cell"], r["seed"]) for r in rows}
+    command = "python benchmarks/bridge_variants.py " + shlex.join(sys.argv[1:] if argv is None else argv)
+    for seed in args.seeds:
+        for text in args.cells:
+            if (text, seed) in done:
+                continue
+            task, env_kwargs = parse_cell(text)
+            new = run_benchmark(
+                [task],
+                ["paper"],
+                [args.n_steps],
+                args.horizons,
+                [seed],
+                [*args.baselines, *variants],
+                env_kwargs,
+                {"naive": CPU_MODEL_KWARGS, "dpc": CPU_MODEL_KWARGS},
+                progress=False,
+                variants=variants,
+            )
+            rows += [{**row, "cell": text} for row in new]
+            atomic_write_json(path, rows)
+            atomic_write_text(args.markdown, markdown(rows, command, args.horizons))
+            summary = ", ".join(f"{r['model']} {r['mse_standardised']:.4f}" for r in new if r["horizon"] == args.horizons[0])
+            print(f"{text} seed {seed}: {summary}", flush=True)
+    atomic_write_text(args.markdown, markdown(rows, command, args.horizons))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
