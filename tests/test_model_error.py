@@ -125,6 +125,24 @@ def test_model_error_cli_rejects_bad_input() -> None:
         model_error.main(["--model-kwargs", "no_colon", "--no-progress"])
 
 
+def test_variants_are_bridges_with_their_own_kwargs_on_the_same_data() -> None:
+    tiny = {"ensemble_size": 2, "n_elites": 1, "hidden_sizes": [16, 16], "weight_decays": [0, 0, 0], "max_epochs": 20}
+    kwargs = {"naive": tiny, "dpc": {**tiny, "warm_start_steps": 0}}
+    common = {"n_starts": 5, "mc_samples": 5, "eval_steps": 300, "progress": False}
+    variants = {"same as dpc": ("dpc", {}), "anchored": ("dpc", {"regression_weight": 1.0})}
+    rows = model_error.run_benchmark(
+        ["Linear"], ["paper"], [300], [1], [0], ["dpc", *variants], {}, kwargs, variants=variants, **common
+    )
+    error = {row["model"]: row["mse"] for row in rows}
+    assert set(error) == {"dpc", "same as dpc", "anchored"}
+    assert error["same as dpc"] == error["dpc"]  # same data, same seed, same kwargs
+    assert error["anchored"] != error["dpc"]
+    with pytest.raises(ValueError, match="must not be one of"):
+        model_error.run_benchmark(["Linear"], ["paper"], [300], [1], [0], ["dpc"], variants={"dpc": ("dpc", {})})
+    with pytest.raises(ValueError, match="unknown model"):
+        model_error.run_benchmark(["Linear"], ["paper"], [300], [1], [0], ["anchor"])
+
+
 @pytest.mark.parametrize("kappa", [1.0, 0.0])
 def test_bridge_and_naive_on_the_analytic_env(kappa: float) -> None:
     """ConfoundedLinear-v0 end to end (collect -> fit -> 1-step interventional error against the closed form)."""

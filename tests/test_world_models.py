@@ -308,6 +308,27 @@ def test_bridge_warm_start_regresses_first_then_uses_the_moment_loss(
         tiny_model("bridge", warm_start_steps=-1)
 
 
+def test_regression_weight_adds_the_squared_error_to_the_moment_loss(tiny_data: Transitions) -> None:
+    weight = 0.5
+    plain, anchored = (tiny_model("bridge", warm_start_steps=0, regression_weight=w, seed=1) for w in (0.0, weight))
+    permutation = np.random.default_rng(0).permutation(tiny_data.n_transitions)
+    prepared = [model._prepare_fit(tiny_data, permutation[120:], permutation[:120]) for model in (plain, anchored)]
+    rows = th.as_tensor(np.random.default_rng(1).integers(0, 480, size=(plain.ensemble_size, 64)))
+    (train, holdout), (train_anchored, holdout_anchored) = prepared
+    with th.no_grad():
+        _, moment = plain._training_loss(train, rows)
+        _, combined = anchored._training_loss(train_anchored, rows)
+        residuals = train["targets"][rows] - plain.network(train["inputs"][rows])
+        expected = moment + weight * (residuals**2).sum(dim=2).mean(dim=1)
+        th.testing.assert_close(combined, expected)
+        held_out = plain._holdout_residuals(holdout)
+        expected = plain._holdout_loss(holdout) + weight * (held_out**2).sum(dim=3).mean(dim=(1, 2))
+        th.testing.assert_close(anchored._holdout_loss(holdout_anchored), expected)
+    assert not th.allclose(combined, moment)
+    with pytest.raises(ValueError, match="regression_weight must be >= 0"):
+        tiny_model("bridge", regression_weight=-0.1)
+
+
 def test_proxy_samplers_draw_from_the_right_rows() -> None:
     obs = th.arange(100, dtype=th.float32)[:, None]
     proxy_w = obs * 10.0
