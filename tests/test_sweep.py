@@ -173,6 +173,35 @@ def _synthetic_sweep(folder, finals: dict[str, list[float]]) -> None:
         (folder / "rows" / f"{row['cell']}.json").write_text(json.dumps(row))
 
 
+def _model_error_sweep(folder, command: str, models: dict[str, float]) -> None:
+    """A model-error sweep folder of rows only: Linear, seeds 0 and 1, each model with the given mse."""
+    base = {"task": "Linear", "confounding": "paper", "n_steps": 100, "horizon": 1, "reward_mse": 0.0, "truth_floor": 0.0,
+            "mse_standardised": 0.0, "floor_standardised": 0.0, "reward_floor": 0.0, "protocol": "monte_carlo",
+            "fit_seconds": 1.0, "epochs": 1}  # fmt: skip
+    (folder / "rows").mkdir(parents=True)
+    cells = []
+    for seed in (0, 1):
+        cell = f"Linear-paper-seed{seed}"
+        cells.append({"cell_id": cell})
+        rows = [{**base, "model": model, "seed": seed, "mse": mse} for model, mse in models.items()]
+        row = {"cell": cell, "kind": "model_error", "status": "done", "rows": rows}
+        (folder / "rows" / f"{cell}.json").write_text(json.dumps(row))
+    (folder / GRID_FILE).write_text(json.dumps({"command": command, "cells": cells}))
+
+
+def test_report_replaces_a_models_rows_from_a_later_sweep(tmp_path) -> None:
+    _model_error_sweep(tmp_path / "all", "sweep all", {"naive": 2.0, "dpc": 1.0})
+    _model_error_sweep(tmp_path / "dpc", "sweep dpc", {"dpc": 0.5})
+    (report,) = write_report(tmp_path / "all", reps=100, command="report", replace_from=[tmp_path / "dpc"])
+    text = report.read_text()
+    assert "| dpc | 100 (1) | 0.500 ± 0.000" in text and "| naive | 100 (1) | 2.000 ± 0.000" in text
+    assert "Rows of Linear/paper/dpc from the sweep `sweep dpc`" in text
+    (plain,) = write_report(tmp_path / "all", out=tmp_path / "plain", reps=100, command="report")
+    assert "| dpc | 100 (1) | 1.000 ± 0.000" in plain.read_text()
+    with pytest.raises(ValueError, match="is not a sweep folder"):
+        write_report(tmp_path / "all", reps=100, replace_from=[tmp_path / "missing"])
+
+
 def test_rliable_aggregation_of_synthetic_rows_gives_the_known_iqm(tmp_path) -> None:
     # IQM = mean of the middle half: 8 seeds 0..7 -> mean(2, 3, 4, 5) = 3.5; with an outlier 1000 -> mean(2..5) still
     finals = {

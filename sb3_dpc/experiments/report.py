@@ -175,8 +175,38 @@ def plot_performance_profiles(groups: list[Group], reps: int) -> Figure:
     return fig
 
 
+def _model_error_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    return [cell_row for row in rows if row["kind"] == "model_error" and row["status"] == "done" for cell_row in row["rows"]]
+
+
+def _check_sweep(sweep: Path) -> list[dict[str, Any]]:
+    if not (sweep / GRID_FILE).exists():
+        raise ValueError(f"{sweep} is not a sweep folder (it needs {GRID_FILE}; python -m sb3_dpc.sweep writes one)")
+    rows = read_rows(sweep)
+    if not rows:
+        raise ValueError(f"{sweep} has no rows yet (rows/*.json): run its sweep first")
+    return rows
+
+
+def replace_model_rows(
+    base: list[dict[str, Any]], newer: list[dict[str, Any]]
+) -> tuple[list[dict[str, Any]], list[tuple[str, str, str]]]:
+    """
+    Model-error rows of ``base`` with every (task, confounding, model) that ``newer`` has taken from ``newer`` instead
+    (all its sizes, horizons and seeds); returns the rows and the replaced keys.
+    """
+    replaced = sorted({(r["task"], r["confounding"], r["model"]) for r in newer})
+    keep = [r for r in base if (r["task"], r["confounding"], r["model"]) not in set(replaced)]
+    return keep + list(newer), replaced
+
+
 def write_report(
-    sweep: str | Path, out: str | Path | None = None, reps: int = 2000, seed: int = 0, command: str = ""
+    sweep: str | Path,
+    out: str | Path | None = None,
+    reps: int = 2000,
+    seed: int = 0,
+    command: str = "",
+    replace_from: list[str | Path] | None = None,
 ) -> list[Path]:
     """
     Regenerate the sweep's tables and figures from its rows; returns the files written.
@@ -186,14 +216,12 @@ def write_report(
     :param reps: bootstrap resamples
     :param seed: the bootstrap's seed
     :param command: the report command, written into ``report.md``
+    :param replace_from: model-error sweeps whose rows replace the sweep's rows of the same (task, confounding, model),
+        in order (e.g. one model re-measured after a change to it); their commands are listed in ``model_error.md``
     :raises ValueError: not a sweep folder, or no rows
     """
     sweep = Path(sweep)
-    if not (sweep / GRID_FILE).exists():
-        raise ValueError(f"{sweep} is not a sweep folder (it needs {GRID_FILE}; python -m sb3_dpc.sweep writes one)")
-    rows = read_rows(sweep)
-    if not rows:
-        raise ValueError(f"{sweep} has no rows yet (rows/*.json): run its sweep first")
+    rows = _check_sweep(sweep)
     out = Path(out) if out is not None else sweep / "report"
     out.mkdir(parents=True, exist_ok=True)
     commands = [read_grid(sweep)["command"], command]
@@ -212,9 +240,17 @@ def write_report(
         atomic_write_json(out / "report.json", payload)
         atomic_write_text(out / "report.md", markdown(summary, left_out, commands, reps))
         written += [out / "report.json", out / "report.md"]
-    model_rows = [
-        cell_row for row in rows if row["kind"] == "model_error" and row["status"] == "done" for cell_row in row["rows"]
-    ]
+    model_rows = _model_error_rows(rows)
+    replacements = []
+    for other in map(Path, replace_from or []):
+        other_rows = _check_sweep(other)
+        newer = _model_error_rows(other_rows)
+        if not newer:
+            raise ValueError(f"{other} has no finished model-error rows to replace with")
+        model_rows, replaced = replace_model_rows(model_rows, newer)
+        rows = rows + [row for row in other_rows if row["kind"] == "model_error" and row["status"] != "done"]
+        keys = ", ".join("/".join(key) for key in replaced)
+        replacements.append(f"Rows of {keys} from the sweep `{read_grid(other)['command']}`")
     if model_rows:
         aggregates = aggregate(model_rows)
         n_steps, horizons = sorted({r["n_steps"] for r in model_rows}), sorted({r["horizon"] for r in model_rows})
@@ -226,7 +262,8 @@ def write_report(
             for row in rows
             if row["kind"] == "model_error" and row["status"] != "done"
         ]
-        text = f"Sweep: `{commands[0]}`\n\nReport: `{command}`\n\n{tables}\n"
+        text = "".join(f"{line}\n\n" for line in [f"Sweep: `{commands[0]}`", *replacements, f"Report: `{command}`"])
+        text += f"{tables}\n"
         if failed:
             text += "\nCells left out (failed):\n\n" + "\n".join(failed) + "\n"
         atomic_write_text(out / "model_error.md", text)
@@ -242,10 +279,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=None, help="where to write (default <sweep>/report)")
     parser.add_argument("--reps", type=positive_int, default=2000, help="bootstrap resamples")
     parser.add_argument("--seed", type=int, default=0, help="the bootstrap's seed")
+    parser.add_argument(
+        "--replace-from",
+        nargs="+",
+        default=[],
+        metavar="SWEEP",
+        help="model-error sweeps whose rows replace the sweep's rows of the same (task, confounding, model)",
+    )
     args = parser.parse_args(argv)
     command = "python -m sb3_dpc.report " + shlex.join(sys.argv[1:] if argv is None else argv)
     try:
-        written = write_report(args.sweep, args.out, args.reps, args.seed, command)
+        written = write_report(args.sweep, args.out, args.reps, args.seed, command, args.replace_from)
     except ValueError as error:
         parser.error(str(error))
     for path in written:
