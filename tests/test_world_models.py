@@ -295,12 +295,13 @@ def test_bridge_warm_start_regresses_first_then_uses_the_moment_loss(
     original = bridge_module.mmr_loss
     monkeypatch.setattr(bridge_module, "mmr_loss", lambda *args, **kwargs: calls.append(1) or original(*args, **kwargs))
     model = tiny_model("bridge", warm_start_steps=4, batch_size=64)
-    model.fit(tiny_data, max_gradient_steps=3)  # three regression steps, judged by the held-out squared error
+    model.fit(tiny_data, max_gradient_steps=3)  # three regression steps
     assert model.gradient_steps_done == 3
-    assert len(calls) == 0
+    held_out_calls = len(calls)  # only the held-out U-statistic (before the fit and after its one epoch)
+    assert held_out_calls == 2
     model.fit(tiny_data, max_gradient_steps=3)  # one more regression step, then two moment-loss steps
     assert model.gradient_steps_done == 6
-    assert len(calls) == 2 + 1  # the two steps and the held-out U-statistic after the epoch
+    assert len(calls) == 2 * held_out_calls + 2
     model.save(tmp_path / "bridge.pt")
     assert WorldModel.load(tmp_path / "bridge.pt").gradient_steps_done == 6
     with pytest.raises(ValueError, match="warm_start_steps must be >= 0"):
@@ -349,28 +350,6 @@ def test_linear_residual_weighting_scales_each_output_by_its_noise(tiny_data: Tr
         th.testing.assert_close(weighted.residual_var, unweighted.var(dim=1, unbiased=False))
     with pytest.raises(ValueError, match="residual_weighting must be one of"):
         tiny_model("bridge", residual_weighting="inverse")
-
-
-def test_the_best_snapshot_search_restarts_when_the_warm_start_ends(
-    tiny_data: Transitions, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    # 480 training rows, 64-row minibatches: 7 steps per epoch, so the warm start ends inside the second epoch
-    model = tiny_model("bridge", warm_start_steps=10, batch_size=64, patience=1, max_epochs=10)
-    seen: list[list[th.Tensor]] = []
-
-    def holdout_loss(holdout: dict[str, th.Tensor]) -> th.Tensor:
-        seen.append([param.detach().clone() for param in model.network.parameters()])
-        # the warm start's loss improves every epoch; the moment loss is worse than any of them and never improves
-        value = 10.0 - len(seen) if model._warming_up() else 100.0
-        return th.full((model.ensemble_size,), value)
-
-    monkeypatch.setattr(model, "_holdout_loss", holdout_loss)
-    stats = model.fit(tiny_data)
-    assert stats["epochs"] == 3 and len(seen) == 4  # before the fit, then after each epoch
-    # kept: the weights after the epoch in which the warm start ended, the first judged by the moment loss
-    for param, kept in zip(model.network.parameters(), seen[2], strict=True):
-        assert th.equal(param, kept)
-    assert not all(th.equal(a, b) for a, b in zip(seen[1], seen[2], strict=True))
 
 
 def test_proxy_samplers_draw_from_the_right_rows() -> None:

@@ -262,10 +262,7 @@ class WorldModel(ABC):
         """(E,) held-out loss of every member (lower is better), under ``th.no_grad``."""
 
     def _warming_up(self) -> bool:
-        """
-        True while the fit is in a warm-start phase, during which patience does not count (default: never). Its
-        held-out loss may differ from the later one: when the phase ends, the search for the best snapshot restarts.
-        """
+        """True while the fit is in a warm-start phase, during which patience does not count (default: never)."""
         return False
 
     def _finish_fit(self, holdout: TensorDict) -> None:  # noqa: B027 (an optional hook)
@@ -355,7 +352,6 @@ class WorldModel(ABC):
         with th.no_grad():
             best_loss = self._holdout_loss(holdout)
         snapshot = [param.detach().clone() for param in self.network.parameters()]
-        warming_up = self._warming_up()
         epochs = gradient_steps = epochs_since_improvement = 0
         train_loss = float("nan")
         while max_epochs is None or epochs < max_epochs:
@@ -378,9 +374,6 @@ class WorldModel(ABC):
                 holdout_loss = self._holdout_loss(holdout)
                 # MBPO's snapshot rule, written so it also holds for a (possibly negative) U-statistic
                 improved = holdout_loss < best_loss - self.improvement_threshold * best_loss.abs()
-                if warming_up and not self._warming_up():  # a new held-out loss: its search starts here
-                    improved = th.ones_like(improved)
-                    warming_up = False
                 best_loss = th.where(improved, holdout_loss, best_loss)
                 for param, saved in zip(self.network.parameters(), snapshot, strict=True):
                     saved[improved] = param.detach()[improved]

@@ -39,8 +39,7 @@ class BridgeWorldModel(WorldModel):
 
     Early stopping, snapshots and elites use the held-out U-statistic (whatever ``statistic`` trains),
     averaged over held-out chunks of about ``batch_size`` rows, each with its own kernel (computed once per
-    fit); during the warm start they use the held-out squared error, the criterion of its loss, and the search for
-    the best snapshot restarts from the weights at the end of the warm start. :meth:`predict` integrates w over ``n_proxy_samples`` draws from the proxy sampler given s only (never
+    fit). :meth:`predict` integrates w over ``n_proxy_samples`` draws from the proxy sampler given s only (never
     given a or z), the same draws for every elite, and averages the elites. :meth:`sample` uses one w draw and a random elite
     per row. :meth:`member_predictions` reports as variance each member's held-out residual variance per
     output (in data units, computed at the end of each fit): the noise of y around h(s, a, w), the bridge
@@ -271,8 +270,6 @@ class BridgeWorldModel(WorldModel):
 
     def _holdout_loss(self, holdout: TensorDict) -> th.Tensor:
         residuals = self._holdout_residuals(holdout) * self.residual_weights
-        if self._warming_up():  # the criterion of the warm start's own loss, the squared error
-            return (residuals**2).mean(dim=(1, 2, 3))
         loss = mmr_loss(residuals, holdout["kernels"], "U").mean(dim=1)
         if self.regression_weight > 0:
             loss = loss + self.regression_weight * (residuals**2).sum(dim=3).mean(dim=(1, 2))
