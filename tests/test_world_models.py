@@ -329,29 +329,6 @@ def test_regression_weight_adds_the_squared_error_to_the_moment_loss(tiny_data: 
         tiny_model("bridge", regression_weight=-0.1)
 
 
-def test_linear_residual_weighting_scales_each_output_by_its_noise(tiny_data: Transitions) -> None:
-    plain, weighted = (tiny_model("bridge", residual_weighting=name, seed=1) for name in ("none", "linear"))
-    permutation = np.random.default_rng(0).permutation(tiny_data.n_transitions)
-    (train, _), (train_weighted, holdout) = (model._prepare_fit(tiny_data, permutation[120:], permutation[:120]) for model in (plain, weighted))
-    # the weights are 1 / the residual std of the least-squares fit of the standardised targets on the standardised inputs
-    design = np.concatenate([train["inputs"].numpy(), np.ones((480, 1))], axis=1).astype(np.float64)
-    targets = train["targets"].numpy().astype(np.float64)
-    residual = targets - design @ np.linalg.lstsq(design, targets, rcond=None)[0]
-    np.testing.assert_allclose(weighted.residual_weights.numpy(), 1 / np.maximum(residual.std(axis=0), 0.05), rtol=1e-3)
-    assert th.equal(plain.residual_weights, th.ones(plain.output_dim))
-    rows = th.as_tensor(np.random.default_rng(1).integers(0, 480, size=(plain.ensemble_size, 64)))
-    with th.no_grad():
-        _, losses = weighted._training_loss(train_weighted, rows)  # the warm start: weighted squared error
-        residuals = (train["targets"][rows] - plain.network(train["inputs"][rows])) * weighted.residual_weights
-        th.testing.assert_close(losses, (residuals**2).mean(dim=(1, 2)))
-        # the reported residual variance stays in data units, unweighted
-        weighted._finish_fit(holdout)
-        unweighted = weighted._holdout_residuals(holdout).flatten(1, 2) * weighted.normalizers["targets"].std
-        th.testing.assert_close(weighted.residual_var, unweighted.var(dim=1, unbiased=False))
-    with pytest.raises(ValueError, match="residual_weighting must be one of"):
-        tiny_model("bridge", residual_weighting="inverse")
-
-
 def test_proxy_samplers_draw_from_the_right_rows() -> None:
     obs = th.arange(100, dtype=th.float32)[:, None]
     proxy_w = obs * 10.0

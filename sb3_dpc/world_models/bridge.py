@@ -15,10 +15,6 @@ from sb3_dpc.world_models.proxy_samplers import make_proxy_sampler, proxy_rows
 #: rows the median heuristic of a minibatch is computed on: its cost grows as rows^2, and 128 random rows
 #: give the median pairwise distance of standardised data to within a few percent (as a 512-row batch does)
 MEDIAN_HEURISTIC_ROWS = 128
-#: how the outputs' residuals are weighted in the losses (see ``residual_weighting``)
-RESIDUAL_WEIGHTINGS: tuple[str, ...] = ("none", "linear")
-#: floor of the per-output residual scale of ``residual_weighting="linear"`` (standardised units): weights <= 400
-MIN_RESIDUAL_SCALE = 0.05
 
 
 class BridgeWorldModel(WorldModel):
@@ -103,7 +99,6 @@ class BridgeWorldModel(WorldModel):
         discrete_action: bool = False,
         warm_start_steps: int = 500,
         regression_weight: float = 0.0,
-        residual_weighting: str = "none",
         holdout_ratio: float = 0.2,
         max_holdout: int = 5000,
         patience: int = 5,
@@ -148,8 +143,6 @@ class BridgeWorldModel(WorldModel):
             raise ValueError(f"warm_start_steps must be >= 0, got {warm_start_steps}")
         if not regression_weight >= 0:
             raise ValueError(f"regression_weight must be >= 0, got {regression_weight}")
-        if residual_weighting not in RESIDUAL_WEIGHTINGS:
-            raise ValueError(f"residual_weighting must be one of {RESIDUAL_WEIGHTINGS}, got {residual_weighting!r}")
         self.proxy_w_dim = proxy_w_dim
         self.proxy_z_dim = proxy_z_dim
         self.statistic = statistic
@@ -160,8 +153,6 @@ class BridgeWorldModel(WorldModel):
         self.discrete_action = discrete_action
         self.warm_start_steps = warm_start_steps
         self.regression_weight = regression_weight
-        self.residual_weighting = residual_weighting
-        self.residual_weights = th.ones(self.output_dim, device=self.device)
         self.gradient_steps_done = 0
         self.proxy_w_sampler = make_proxy_sampler(proxy_sampler, **(proxy_sampler_kwargs or {}))
         self._setup_model()
@@ -223,8 +214,6 @@ class BridgeWorldModel(WorldModel):
         inputs = self.normalizers["inputs"](inputs)
         targets = self.normalizers["targets"](targets)
         instruments = self.normalizers["instruments"](instruments)
-        if self.residual_weighting == "linear":
-            self.residual_weights = 1.0 / self._linear_residual_scale(inputs[train_t], targets[train_t])
         # the empirical p(w | s) of all rows, for the interventional integral
         self.proxy_w_sampler.fit(obs, proxy_w, self._generator)
         # held-out chunks of equal size (>= batch_size when possible), their kernels fixed for the whole fit
@@ -239,15 +228,8 @@ class BridgeWorldModel(WorldModel):
         train = {"inputs": inputs[train_t], "targets": targets[train_t], "instruments": instruments[train_t]}
         return train, holdout
 
-    @staticmethod
-    def _linear_residual_scale(inputs: th.Tensor, targets: th.Tensor) -> th.Tensor:
-        """Per-output residual std of the least-squares linear regression of the targets on the inputs (floored)."""
-        design = th.cat([inputs, th.ones_like(inputs[:, :1])], dim=1)
-        coefficients = th.linalg.lstsq(design, targets).solution
-        return (targets - design @ coefficients).std(dim=0, unbiased=False).clamp_min(MIN_RESIDUAL_SCALE)
-
     def _training_loss(self, train: TensorDict, rows: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        residuals = (train["targets"][rows] - self.network(train["inputs"][rows])) * self.residual_weights
+        residuals = train["targets"][rows] - self.network(train["inputs"][rows])
         if self._warming_up():
             member_losses = (residuals**2).mean(dim=(1, 2))  # the warm start: the (s, a, w) regression
         else:
@@ -269,7 +251,7 @@ class BridgeWorldModel(WorldModel):
         return holdout["targets"] - predictions
 
     def _holdout_loss(self, holdout: TensorDict) -> th.Tensor:
-        residuals = self._holdout_residuals(holdout) * self.residual_weights
+        residuals = self._holdout_residuals(holdout)
         loss = mmr_loss(residuals, holdout["kernels"], "U").mean(dim=1)
         if self.regression_weight > 0:
             loss = loss + self.regression_weight * (residuals**2).sum(dim=3).mean(dim=(1, 2))
