@@ -110,6 +110,19 @@ def test_in_process_sweep_lines_when_not_on_a_tty(tmp_path, capsys) -> None:
     assert err[-1] == "sweep: 1 done, 0 failed of 1 cells"
 
 
+def test_max_cells_runs_a_share_and_leaves_the_rest_for_a_later_run(tmp_path) -> None:
+    cells = _cells(algos=("sac",), seeds=(0, 1, 2))
+    rows = run_sweep(cells, tmp_path, workers=1, progress=False, max_cells=2)
+    assert [row["cell"] for row in rows] == [f"{LINEAR}-sac-seed0", f"{LINEAR}-sac-seed1"]
+    assert not (tmp_path / "cells" / f"{LINEAR}-sac-seed2").exists()
+    assert "left for a later run: " + f"{LINEAR}-sac-seed2" in (tmp_path / "sweep.log").read_text()
+    rows = run_sweep(cells, tmp_path, workers=1, progress=False, max_cells=2)  # the same grid: the last cell now
+    assert [row["cell"] for row in rows] == [f"{LINEAR}-sac-seed{seed}" for seed in range(3)]
+    assert (tmp_path / "sweep.log").read_text().count("skip ") == 2
+    with pytest.raises(ValueError, match="max_cells must be >= 1"):
+        run_sweep(cells, tmp_path, workers=1, progress=False, max_cells=0)
+
+
 def test_sweep_cli_refuses_bad_input_in_one_line(tmp_path, capsys) -> None:
     for argv, message in (
         (["train", "--algo", "sac-dpcc", "--env", "Linear"], "unknown algo 'sac-dpcc'. Did you mean sac-dpc"),

@@ -112,6 +112,9 @@ class SweepProgress:
             self._bar.update()
         self._write(f"[{self.done + self.failed}/{self.total}] skip {cell_id}: complete.json in its folder", show=True)
 
+    def deferred(self, cell_id: str) -> None:
+        self._write(f"left for a later run: {cell_id} (max_cells)", show=True)
+
     def started(self, cell: Cell, attempt: int) -> None:
         self.running += 1
         self._write(f"start {cell.cell_id}" + (f" (attempt {attempt})" if attempt > 1 else ""), show=False)
@@ -195,9 +198,11 @@ def run_sweep(
     command: str = "",
     progress: bool = True,
     stream: TextIO | None = None,
+    max_cells: int | None = None,
 ) -> list[dict[str, Any]]:
     """
-    Run the cells that have not finished and write their rows; returns the rows of every cell (grid order).
+    Run the cells that have not finished and write their rows; returns the rows of every cell that has one (grid
+    order).
 
     :param cells: the grid
     :param folder: the sweep's results folder (created; an existing one is resumed)
@@ -208,10 +213,14 @@ def run_sweep(
     :param command: the command line, written to ``grid.json``
     :param progress: a bar on a terminal, a line per finished cell otherwise
     :param stream: where progress goes (default: standard error)
+    :param max_cells: run at most this many of the unfinished cells (the first in grid order) and leave the others
+        for a later call: a share of a long sweep sized to the time at hand (None: all)
     :raises SweepSpecError: see :func:`write_grid`
     """
     if workers is not None and workers < 1:
         raise SweepSpecError(f"workers must be >= 1, got {workers}")
+    if max_cells is not None and max_cells < 1:
+        raise SweepSpecError(f"max_cells must be >= 1 or None, got {max_cells}")
     if retries < 0:
         raise SweepSpecError(f"retries must be >= 0, got {retries}")
     folder = Path(folder).absolute()
@@ -227,6 +236,10 @@ def run_sweep(
         else:
             atomic_write_json(folder / ROWS_FOLDER / f"{cell.cell_id}.json", row)
             monitor.skipped(cell.cell_id)
+    if max_cells is not None and len(todo) > max_cells:
+        for cell, _ in todo[max_cells:]:
+            monitor.deferred(cell.cell_id)
+        todo = todo[:max_cells]
     started = False
     try:
         if todo and (workers != 1 or address is not None):

@@ -36,6 +36,9 @@ def _sweep_options() -> argparse.ArgumentParser:
     group.add_argument("--address", default=None, help="join this Ray cluster (e.g. 'auto' or <head-ip>:6379)")
     group.add_argument("--retries", type=int, default=0, help="further attempts of a failed cell")
     group.add_argument("--no-progress", action="store_true", help="no bar and no per-cell lines (sweep.log only)")
+    group.add_argument(
+        "--max-cells", type=positive_int, default=None, help="run at most N unfinished cells now (grid order), the rest later"
+    )
     return options
 
 
@@ -101,12 +104,14 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--retries must be >= 0, got {args.retries}")
         rows = run_sweep(
             cells, args.out, workers=args.workers, address=args.address, retries=args.retries, command=command,
-            progress=not args.no_progress,
+            progress=not args.no_progress, max_cells=args.max_cells,
         )  # fmt: skip
     except ValueError as error:
         parser.error(str(error))
     failed = [row for row in rows if row["status"] != "done"]
     print(f"{len(rows) - len(failed)} of {len(cells)} cells done; rows in {args.out}/rows/")
+    if len(rows) < len(cells):
+        print(f"{len(cells) - len(rows)} cells left for a later run of the same command")
     for row in failed:
         print(f"failed: {row['cell']}: {row['error']} (log: {args.out}/cells/{row['cell']}/cell.log)")
     return 1 if failed else 0
