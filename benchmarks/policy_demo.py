@@ -10,7 +10,7 @@ CPU each; ``--workers 1``: in this process) in the sweep folder ``--log-folder``
 skipped. Then ``summary.json`` (rows ``{"task", "algo", "seed", "timesteps", "deployed_return"}``, one per evaluation
 point) and ``timing.json`` are rewritten from the sweep's rows, and ``learning_curves.csv``,
 ``learning_curves.png``, ``timing.md`` (wall clock per env step and its split) and the rliable report in
-``<out>/rliable/`` (``report.md``, ``report.json``, figures; :mod:`sb3_dpc.experiments.report`) are rebuilt.
+``<out>/rliable/<task>/`` (``report.md``, ``report.json``, figures; :mod:`sb3_dpc.experiments.report`) are rebuilt.
 """
 
 import argparse
@@ -95,6 +95,7 @@ def main() -> int:
     parser.add_argument("-params", "--hyperparams", dest="params", nargs="*", default=[], help="overrides for every algo")
     parser.add_argument("--log-folder", default=None, help="the sweep folder (default logs/policy_demo/<task>)")
     parser.add_argument("--workers", type=int, default=None, help="runs at a time (default: all cores; 1: no Ray)")
+    parser.add_argument("--max-cells", type=int, default=None, help="run at most N unfinished runs now, the rest later")
     parser.add_argument("--out", default="results/policy")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--report-only", action="store_true", help="rebuild the CSV / PNG / timing from summary.json")
@@ -113,7 +114,7 @@ def main() -> int:
             [args.task], args.algos, args.seeds, env_kwargs=env_kwargs, algo_params=algo_params, preset=args.preset,
             n_timesteps=args.n_timesteps, eval_freq=args.eval_freq, eval_episodes=args.eval_episodes, threads=args.threads,
         )  # fmt: skip
-        rows = [row for row in run_sweep(cells, sweep, workers=args.workers, command=command) if row["status"] == "done"]
+        rows = [row for row in run_sweep(cells, sweep, workers=args.workers, command=command, max_cells=args.max_cells) if row["status"] == "done"]
         summary = [
             {"task": args.task, "algo": row["algo"], "seed": row["seed"], "timesteps": step, "deployed_return": value}
             for row in rows
@@ -122,7 +123,7 @@ def main() -> int:
         timing = [{"task": args.task, "algo": r["algo"], "seed": r["seed"], **r["timing"]} for r in rows]
         for name, new in (("summary.json", summary), ("timing.json", timing)):  # other tasks' rows stay
             atomic_write_json(out / name, [r for r in _read(out / name) if r["task"] != args.task] + new)
-        rliable_out = str(out / "rliable")
+        rliable_out = str(out / "rliable" / args.task)  # one report per task: each task is its own sweep
         write_report(sweep, rliable_out, command="python -m sb3_dpc.report " + shlex.join([sweep, "--out", rliable_out]))
     write_reports(out, command)
     return 0
