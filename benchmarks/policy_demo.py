@@ -110,10 +110,15 @@ def main() -> int:
         overrides = parse_key_values(args.params, "-params")
         # Model-based keys (world_model_kwargs, rollout_*, ...) only go to the algorithms that take them.
         algo_params = {algo: {k: v for k, v in overrides.items() if k in allowed_keys(algo)} for algo in args.algos}
-        cells = train_cells(
-            [args.task], args.algos, args.seeds, env_kwargs=env_kwargs, algo_params=algo_params, preset=args.preset,
-            n_timesteps=args.n_timesteps, eval_freq=args.eval_freq, eval_episodes=args.eval_episodes, threads=args.threads,
-        )  # fmt: skip
+        # seed-major: a share of the grid (--max-cells) has every algorithm at the same seeds
+        cells = [
+            cell
+            for seed in args.seeds
+            for cell in train_cells(
+                [args.task], args.algos, [seed], env_kwargs=env_kwargs, algo_params=algo_params, preset=args.preset,
+                n_timesteps=args.n_timesteps, eval_freq=args.eval_freq, eval_episodes=args.eval_episodes, threads=args.threads,
+            )  # fmt: skip
+        ]
         rows = [row for row in run_sweep(cells, sweep, workers=args.workers, command=command, max_cells=args.max_cells) if row["status"] == "done"]
         summary = [
             {"task": args.task, "algo": row["algo"], "seed": row["seed"], "timesteps": step, "deployed_return": value}
