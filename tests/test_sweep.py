@@ -115,7 +115,7 @@ def test_max_cells_runs_a_share_and_leaves_the_rest_for_a_later_run(tmp_path) ->
     rows = run_sweep(cells, tmp_path, workers=1, progress=False, max_cells=2)
     assert [row["cell"] for row in rows] == [f"{LINEAR}-sac-seed0", f"{LINEAR}-sac-seed1"]
     assert not (tmp_path / "cells" / f"{LINEAR}-sac-seed2").exists()
-    assert "left for a later run: " + f"{LINEAR}-sac-seed2" in (tmp_path / "sweep.log").read_text()
+    assert f"left for a later run (max_cells): 1 cells, {LINEAR}-sac-seed2\n" in (tmp_path / "sweep.log").read_text()
     rows = run_sweep(cells, tmp_path, workers=1, progress=False, max_cells=2)  # the same grid: the last cell now
     assert [row["cell"] for row in rows] == [f"{LINEAR}-sac-seed{seed}" for seed in range(3)]
     assert (tmp_path / "sweep.log").read_text().count("skip ") == 2

@@ -112,8 +112,8 @@ class SweepProgress:
             self._bar.update()
         self._write(f"[{self.done + self.failed}/{self.total}] skip {cell_id}: complete.json in its folder", show=True)
 
-    def deferred(self, cell_id: str) -> None:
-        self._write(f"left for a later run: {cell_id} (max_cells)", show=True)
+    def deferred(self, cell_ids: list[str]) -> None:
+        self._write(f"left for a later run (max_cells): {len(cell_ids)} cells, {', '.join(cell_ids)}", show=True)
 
     def started(self, cell: Cell, attempt: int) -> None:
         self.running += 1
@@ -237,8 +237,7 @@ def run_sweep(
             atomic_write_json(folder / ROWS_FOLDER / f"{cell.cell_id}.json", row)
             monitor.skipped(cell.cell_id)
     if max_cells is not None and len(todo) > max_cells:
-        for cell, _ in todo[max_cells:]:
-            monitor.deferred(cell.cell_id)
+        monitor.deferred([cell.cell_id for cell, _ in todo[max_cells:]])
         todo = todo[:max_cells]
     started = False
     try:
