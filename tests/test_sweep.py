@@ -111,14 +111,20 @@ def test_in_process_sweep_lines_when_not_on_a_tty(tmp_path, capsys) -> None:
 
 
 def test_max_cells_runs_a_share_and_leaves_the_rest_for_a_later_run(tmp_path) -> None:
-    cells = _cells(algos=("sac",), seeds=(0, 1, 2))
+    cells = _cells(algos=("sac",), seeds=(0, 1, 2, 3))
+    ids = [f"{LINEAR}-sac-seed{seed}" for seed in range(4)]
     rows = run_sweep(cells, tmp_path, workers=1, progress=False, max_cells=2)
-    assert [row["cell"] for row in rows] == [f"{LINEAR}-sac-seed0", f"{LINEAR}-sac-seed1"]
-    assert not (tmp_path / "cells" / f"{LINEAR}-sac-seed2").exists()
-    assert f"left for a later run (max_cells): 1 cells, {LINEAR}-sac-seed2\n" in (tmp_path / "sweep.log").read_text()
-    rows = run_sweep(cells, tmp_path, workers=1, progress=False, max_cells=2)  # the same grid: the last cell now
-    assert [row["cell"] for row in rows] == [f"{LINEAR}-sac-seed{seed}" for seed in range(3)]
-    assert (tmp_path / "sweep.log").read_text().count("skip ") == 2
+    assert [row["cell"] for row in rows] == ids[:2]
+    assert not (tmp_path / "cells" / ids[2]).exists()
+    assert f"left for a later run (max_cells): 2 cells, {ids[2]}, {ids[3]}\n" in (tmp_path / "sweep.log").read_text()
+    # an earlier failure of a cell left for later is not reported as this run's
+    stale = {"cell": ids[3], "kind": "train", "status": "failed", "error": "earlier"}
+    (tmp_path / "rows" / f"{ids[3]}.json").write_text(json.dumps(stale))
+    assert [row["cell"] for row in run_sweep(cells, tmp_path, workers=1, progress=False, max_cells=1)] == ids[:3]
+    # the same grid in another order resumes: the last cell now
+    rows = run_sweep(cells[::-1], tmp_path, workers=1, progress=False, max_cells=2)
+    assert [row["cell"] for row in rows] == ids and all(row["status"] == "done" for row in rows)
+    assert (tmp_path / "sweep.log").read_text().count("skip ") == 5
     with pytest.raises(ValueError, match="max_cells must be >= 1"):
         run_sweep(cells, tmp_path, workers=1, progress=False, max_cells=0)
 

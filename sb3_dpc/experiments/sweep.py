@@ -42,7 +42,8 @@ class SweepSpecError(ValueError):
 
 def write_grid(folder: Path, cells: Sequence[Cell], command: str) -> None:
     """
-    Write ``grid.json``, or check that the folder's grid is this one (a sweep is resumed with its own grid).
+    Write ``grid.json``, or check that the folder's grid is this one, the same cells in any order (a sweep is resumed
+    with its own grid, and in the order of its ``grid.json``).
 
     :raises SweepSpecError: duplicate cell ids, or a folder that holds a different grid
     """
@@ -54,7 +55,8 @@ def write_grid(folder: Path, cells: Sequence[Cell], command: str) -> None:
     grid = {"command": command, "cells": [cell.to_dict() for cell in cells]}
     if grid_file.exists():
         saved = json.loads(grid_file.read_text())
-        if saved["cells"] != grid["cells"]:
+        by_id = {cell["cell_id"]: cell for cell in grid["cells"]}
+        if len(saved["cells"]) != len(by_id) or any(by_id.get(cell["cell_id"]) != cell for cell in saved["cells"]):
             raise SweepSpecError(
                 f"{folder} holds another grid ({len(saved['cells'])} cells, command: {saved['command']}); "
                 "resume it with the same arguments or give another --out"
@@ -202,7 +204,7 @@ def run_sweep(
 ) -> list[dict[str, Any]]:
     """
     Run the cells that have not finished and write their rows; returns the rows of every cell that has one (grid
-    order).
+    order), except the cells ``max_cells`` leaves for later.
 
     :param cells: the grid
     :param folder: the sweep's results folder (created; an existing one is resumed)
@@ -236,7 +238,9 @@ def run_sweep(
         else:
             atomic_write_json(folder / ROWS_FOLDER / f"{cell.cell_id}.json", row)
             monitor.skipped(cell.cell_id)
+    deferred = set()
     if max_cells is not None and len(todo) > max_cells:
+        deferred = {cell.cell_id for cell, _ in todo[max_cells:]}
         monitor.deferred([cell.cell_id for cell, _ in todo[max_cells:]])
         todo = todo[:max_cells]
     started = False
@@ -262,4 +266,4 @@ def run_sweep(
             import ray
 
             ray.shutdown()
-    return read_rows(folder)
+    return [row for row in read_rows(folder) if row["cell"] not in deferred]  # not a deferred cell's earlier failure
