@@ -192,16 +192,17 @@ def _synthetic_sweep(folder, finals: dict[str, list[float]]) -> None:
         (folder / "rows" / f"{row['cell']}.json").write_text(json.dumps(row))
 
 
-def _model_error_sweep(folder, command: str, models: dict[str, float]) -> None:
-    """A model-error sweep folder of rows only: Linear, seeds 0 and 1, each model with the given mse."""
+def _model_error_sweep(folder, command: str, models: dict[str, float], seeds=(0, 1), env_kwargs=None) -> None:
+    """A model-error sweep folder of rows only: Linear at the given seeds, each model with the given mse."""
     base = {"task": "Linear", "confounding": "paper", "n_steps": 100, "horizon": 1, "reward_mse": 0.0, "truth_floor": 0.0,
             "mse_standardised": 0.0, "floor_standardised": 0.0, "reward_floor": 0.0, "protocol": "monte_carlo",
             "fit_seconds": 1.0, "epochs": 1}  # fmt: skip
     (folder / "rows").mkdir(parents=True)
     cells = []
-    for seed in (0, 1):
+    for seed in seeds:
         cell = f"Linear-paper-seed{seed}"
-        cells.append({"cell_id": cell})
+        spec = {"models": list(models), "seeds": [seed], "env_kwargs": env_kwargs or {}, "n_steps": [100], "horizons": [1]}
+        cells.append({"cell_id": cell, "kind": "model_error", "spec": spec, "labels": {"task": "Linear", "confounding": "paper"}})
         rows = [{**base, "model": model, "seed": seed, "mse": mse} for model, mse in models.items()]
         row = {"cell": cell, "kind": "model_error", "status": "done", "rows": rows}
         (folder / "rows" / f"{cell}.json").write_text(json.dumps(row))
@@ -219,6 +220,13 @@ def test_report_replaces_a_models_rows_from_a_later_sweep(tmp_path) -> None:
     assert "| dpc | 100 (1) | 1.000 ± 0.000" in plain.read_text()
     with pytest.raises(ValueError, match="is not a sweep folder"):
         write_report(tmp_path / "all", reps=100, replace_from=[tmp_path / "missing"])
+    # a replacement must cover the same cells, measured with the same benchmark
+    _model_error_sweep(tmp_path / "one_seed", "sweep dpc seed 0", {"dpc": 0.5}, seeds=(0,))
+    with pytest.raises(ValueError, match="cover 1 .* the sweep's 2"):
+        write_report(tmp_path / "all", reps=100, replace_from=[tmp_path / "one_seed"])
+    _model_error_sweep(tmp_path / "noisy", "sweep dpc noisy", {"dpc": 0.5}, env_kwargs={"proxy_noise": 1.0})
+    with pytest.raises(ValueError, match="with another benchmark"):
+        write_report(tmp_path / "all", reps=100, replace_from=[tmp_path / "noisy"])
 
 
 def test_rliable_aggregation_of_synthetic_rows_gives_the_known_iqm(tmp_path) -> None:

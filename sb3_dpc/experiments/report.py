@@ -188,14 +188,43 @@ def _check_sweep(sweep: Path) -> list[dict[str, Any]]:
     return rows
 
 
+#: what may differ between a sweep and one whose rows replace some of its models' rows
+_REPLACEABLE_SPEC_KEYS = ("models", "model_kwargs", "seeds")
+
+
+def _benchmark_specs(sweep: Path) -> dict[tuple[str, str], dict[str, Any]]:
+    """(task, confounding) -> the benchmark spec of the sweep's model-error cells, less what a replacement may change."""
+    specs = {}
+    for cell in read_grid(sweep)["cells"]:
+        if cell.get("kind") == "model_error":
+            spec = {key: value for key, value in cell["spec"].items() if key not in _REPLACEABLE_SPEC_KEYS}
+            specs[(cell["labels"]["task"], cell["labels"]["confounding"])] = spec
+    return specs
+
+
 def replace_model_rows(
     base: list[dict[str, Any]], newer: list[dict[str, Any]]
 ) -> tuple[list[dict[str, Any]], list[tuple[str, str, str]]]:
     """
     Model-error rows of ``base`` with every (task, confounding, model) that ``newer`` has taken from ``newer`` instead
     (all its sizes, horizons and seeds); returns the rows and the replaced keys.
+
+    :raises ValueError: ``newer`` lacks a (size, horizon, seed) that ``base`` has for that task and confounding, or has
+        one it lacks (the tables would then average the models over different cells)
     """
     replaced = sorted({(r["task"], r["confounding"], r["model"]) for r in newer})
+    for task, confounding, model in replaced:
+        have = {(r["n_steps"], r["horizon"], r["seed"]) for r in base if (r["task"], r["confounding"]) == (task, confounding)}
+        got = {
+            (r["n_steps"], r["horizon"], r["seed"])
+            for r in newer
+            if (r["task"], r["confounding"], r["model"]) == (task, confounding, model)
+        }
+        if have and got != have:
+            raise ValueError(
+                f"the rows of {task}/{confounding}/{model} to replace with cover {len(got)} (size, horizon, seed) cells, "
+                f"the sweep's {len(have)}; missing {sorted(have - got)[:3]}, extra {sorted(got - have)[:3]}"
+            )
     keep = [r for r in base if (r["task"], r["confounding"], r["model"]) not in set(replaced)]
     return keep + list(newer), replaced
 
@@ -242,13 +271,24 @@ def write_report(
         written += [out / "report.json", out / "report.md"]
     model_rows = _model_error_rows(rows)
     replacements = []
+    specs = _benchmark_specs(sweep) if replace_from else {}
     for other in map(Path, replace_from or []):
         other_rows = _check_sweep(other)
         newer = _model_error_rows(other_rows)
         if not newer:
             raise ValueError(f"{other} has no finished model-error rows to replace with")
+        for key, spec in _benchmark_specs(other).items():
+            if specs.get(key) != spec:
+                raise ValueError(
+                    f"{other} measured {'/'.join(key)} with another benchmark than {sweep} (env kwargs, sizes, horizons "
+                    f"or protocol differ; only {', '.join(_REPLACEABLE_SPEC_KEYS)} may): its rows cannot replace these"
+                )
         model_rows, replaced = replace_model_rows(model_rows, newer)
-        rows = rows + [row for row in other_rows if row["kind"] == "model_error" and row["status"] != "done"]
+        rows = rows + [
+            {**row, "cell": f"{row['cell']} (of {other})"}
+            for row in other_rows
+            if row["kind"] == "model_error" and row["status"] != "done"
+        ]
         keys = ", ".join("/".join(key) for key in replaced)
         replacements.append(f"Rows of {keys} from the sweep `{read_grid(other)['command']}`")
     if model_rows:
@@ -281,10 +321,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="the bootstrap's seed")
     parser.add_argument(
         "--replace-from",
-        nargs="+",
+        action="append",
         default=[],
         metavar="SWEEP",
-        help="model-error sweeps whose rows replace the sweep's rows of the same (task, confounding, model)",
+        help="a model-error sweep whose rows replace the sweep's rows of the same (task, confounding, model); repeatable",
     )
     args = parser.parse_args(argv)
     command = "python -m sb3_dpc.report " + shlex.join(sys.argv[1:] if argv is None else argv)
