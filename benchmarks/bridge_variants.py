@@ -1,7 +1,8 @@
 """
 Bridge estimator variants side by side: the k-step interventional error of bridge models with different
 constructor kwargs, beside naive / adjusted / oracle fitted on the same data (one data set and one oracle truth
-per cell and seed). Resumable: (cell, seed) pairs already in ``--json`` are skipped.
+per cell and seed). Resumable: the models a (cell, seed) already has in ``--json`` are skipped, so a later run with
+more variants fits only those (on the same data: collection is seeded).
 
     python benchmarks/bridge_variants.py --cells HalfCheetah: Swimmer: Hopper:proxy_noise=1.0 \\
         --variants 'mmr=' 'anchor 0.1=regression_weight:0.1' --seeds 0 1 2 \\
@@ -13,6 +14,7 @@ an empty list is the default bridge); a cell is ``Task:key=value,...`` (env kwar
 
 import argparse
 import json
+import re
 import shlex
 import sys
 from collections import defaultdict
@@ -26,11 +28,15 @@ from sb3_dpc.model_error import CPU_MODEL_KWARGS, run_benchmark
 from sb3_dpc.utils import atomic_write_json, atomic_write_text, parse_key_values
 
 
+def _split(text: str) -> list[str]:
+    """Split on the commas outside brackets, so that list values such as ``hidden_sizes:[64,64]`` stay whole."""
+    return [item for item in re.split(r",(?![^\[]*\])", text) if item]
+
+
 def parse_cell(text: str) -> tuple[str, dict[str, Any]]:
     """``Task:key=value,key=value`` -> (task, env kwargs)."""
     task, _, rest = text.partition(":")
-    pairs = [item.replace("=", ":", 1) for item in rest.split(",") if item]
-    return task, parse_key_values(pairs, "--cells")
+    return task, parse_key_values([item.replace("=", ":", 1) for item in _split(rest)], "--cells")
 
 
 def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
@@ -38,7 +44,7 @@ def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
     label, sep, rest = text.partition("=")
     if not sep or not label:
         raise SystemExit(f"--variants: expected 'label=key:value,...', got {text!r}")
-    return label, parse_key_values([item for item in rest.split(",") if item], "--variants")
+    return label, parse_key_values(_split(rest), "--variants")
 
 
 def markdown(rows: list[dict[str, Any]], command: str, horizons: list[int]) -> str:
@@ -90,11 +96,12 @@ def main(argv: list[str] | None = None) -> int:
     variants = {label: ("dpc", kwargs) for label, kwargs in map(parse_variant, args.variants)}
     path = Path(args.json)
     rows: list[dict[str, Any]] = json.loads(path.read_text()) if path.exists() else []
-    done = {(r["cell"], r["seed"]) for r in rows}
+    done = {(r["cell"], r["seed"], r["model"]) for r in rows}
     command = "python benchmarks/bridge_variants.py " + shlex.join(sys.argv[1:] if argv is None else argv)
     for seed in args.seeds:
         for text in args.cells:
-            if (text, seed) in done:
+            models = [model for model in [*args.baselines, *variants] if (text, seed, model) not in done]
+            if not models:
                 continue
             task, env_kwargs = parse_cell(text)
             new = run_benchmark(
@@ -103,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
                 [args.n_steps],
                 args.horizons,
                 [seed],
-                [*args.baselines, *variants],
+                models,
                 env_kwargs,
                 {"naive": CPU_MODEL_KWARGS, "dpc": CPU_MODEL_KWARGS},
                 progress=False,

@@ -25,6 +25,7 @@ import numpy as np
 import torch as th
 from matplotlib.figure import Figure
 
+from sb3_dpc.cli import positive_int
 from sb3_dpc.experiments import run_sweep, train_cells
 from sb3_dpc.experiments.report import write_report
 from sb3_dpc.hyperparams import allowed_keys
@@ -95,7 +96,7 @@ def main() -> int:
     parser.add_argument("-params", "--hyperparams", dest="params", nargs="*", default=[], help="overrides for every algo")
     parser.add_argument("--log-folder", default=None, help="the sweep folder (default logs/policy_demo/<task>)")
     parser.add_argument("--workers", type=int, default=None, help="runs at a time (default: all cores; 1: no Ray)")
-    parser.add_argument("--max-cells", type=int, default=None, help="run at most N unfinished runs now, the rest later")
+    parser.add_argument("--max-cells", type=positive_int, default=None, help="run at most N unfinished runs now, the rest later")
     parser.add_argument("--out", default="results/policy")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--report-only", action="store_true", help="rebuild the CSV / PNG / timing from summary.json")
