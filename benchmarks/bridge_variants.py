@@ -76,7 +76,8 @@ def markdown(rows: list[dict[str, Any]], command: str, horizons: list[int]) -> s
             text = []
             for cell in cells:
                 vals, rat = values.get((cell, model, horizon)), ratios.get((cell, model, horizon))
-                text.append(f"{np.mean(vals):.4f} ({np.mean(rat):.2f})" if vals and rat else (f"{np.mean(vals):.4f}" if vals else "–"))
+                cell_text = f"{np.mean(vals):.4f}" if vals else "–"
+                text.append(f"{cell_text} ({np.mean(rat):.2f})" if vals and rat else cell_text)
             lines.append(f"| {model} | " + " | ".join(text) + " |")
     return "\n".join(lines) + "\n"
 

@@ -16,16 +16,10 @@ from pathlib import Path
 from typing import Any
 
 import torch as th
+from bridge_variants import parse_cell  # the sibling script's cell syntax (run from the repository root)
 
 from sb3_dpc.model_error import CPU_MODEL_KWARGS, run_benchmark
-from sb3_dpc.utils import atomic_write_json, atomic_write_text, parse_key_values
-
-
-def parse_cell(text: str) -> tuple[str, dict[str, Any]]:
-    """``Task:key=value,key=value`` -> (task, env kwargs)."""
-    task, _, rest = text.partition(":")
-    pairs = [item.replace("=", ":", 1) for item in rest.split(",") if item]
-    return task, parse_key_values(pairs, "--cells")
+from sb3_dpc.utils import atomic_write_json, atomic_write_text
 
 
 def main(argv: list[str] | None = None) -> int:

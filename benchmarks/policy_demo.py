@@ -96,7 +96,7 @@ def main() -> int:
     parser.add_argument("-params", "--hyperparams", dest="params", nargs="*", default=[], help="overrides for every algo")
     parser.add_argument("--log-folder", default=None, help="the sweep folder (default logs/policy_demo/<task>)")
     parser.add_argument("--workers", type=int, default=None, help="runs at a time (default: all cores; 1: no Ray)")
-    parser.add_argument("--max-cells", type=positive_int, default=None, help="run at most N unfinished runs now, the rest later")
+    parser.add_argument("--max-cells", type=positive_int, default=None, help="run at most N unfinished runs now")
     parser.add_argument("--out", default="results/policy")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--report-only", action="store_true", help="rebuild the CSV / PNG / timing from summary.json")
@@ -116,11 +116,20 @@ def main() -> int:
             cell
             for seed in args.seeds
             for cell in train_cells(
-                [args.task], args.algos, [seed], env_kwargs=env_kwargs, algo_params=algo_params, preset=args.preset,
-                n_timesteps=args.n_timesteps, eval_freq=args.eval_freq, eval_episodes=args.eval_episodes, threads=args.threads,
+                [args.task],
+                args.algos,
+                [seed],
+                env_kwargs=env_kwargs,
+                algo_params=algo_params,
+                preset=args.preset,
+                n_timesteps=args.n_timesteps,
+                eval_freq=args.eval_freq,
+                eval_episodes=args.eval_episodes,
+                threads=args.threads,
             )  # fmt: skip
         ]
-        rows = [row for row in run_sweep(cells, sweep, workers=args.workers, command=command, max_cells=args.max_cells) if row["status"] == "done"]
+        ran = run_sweep(cells, sweep, workers=args.workers, command=command, max_cells=args.max_cells)
+        rows = [row for row in ran if row["status"] == "done"]
         summary = [
             {"task": args.task, "algo": row["algo"], "seed": row["seed"], "timesteps": step, "deployed_return": value}
             for row in rows

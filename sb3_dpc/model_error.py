@@ -87,7 +87,10 @@ def run_benchmark(
     env_kwargs, model_kwargs, variants = env_kwargs or {}, model_kwargs or {}, variants or {}
     for label, (kind, _) in variants.items():
         if label in MODELS or kind not in ("naive", "adjusted", "dpc"):
-            raise ValueError(f"variant {label!r}: the label must not be one of {MODELS} and its model one of naive, adjusted, dpc (got {kind!r})")
+            raise ValueError(
+                f"variant {label!r}: the label must not be one of {MODELS} and its model one of naive, adjusted, dpc "
+                f"(got {kind!r})"
+            )
     unknown = sorted(set(models) - set(MODELS) - set(variants))
     if unknown:
         raise ValueError(f"unknown model(s) {unknown}; allowed: {MODELS} or a variant's label")

@@ -202,7 +202,8 @@ def _model_error_sweep(folder, command: str, models: dict[str, float], seeds=(0,
     for seed in seeds:
         cell = f"Linear-paper-seed{seed}"
         spec = {"models": list(models), "seeds": [seed], "env_kwargs": env_kwargs or {}, "n_steps": [100], "horizons": [1]}
-        cells.append({"cell_id": cell, "kind": "model_error", "spec": spec, "labels": {"task": "Linear", "confounding": "paper"}})
+        labels = {"task": "Linear", "confounding": "paper"}
+        cells.append({"cell_id": cell, "kind": "model_error", "spec": spec, "labels": labels})
         rows = [{**base, "model": model, "seed": seed, "mse": mse} for model, mse in models.items()]
         row = {"cell": cell, "kind": "model_error", "status": "done", "rows": rows}
         (folder / "rows" / f"{cell}.json").write_text(json.dumps(row))

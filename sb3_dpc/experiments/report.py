@@ -225,7 +225,8 @@ def replace_model_rows(
                 f"the rows of {task}/{confounding}/{model} to replace with cover {len(got)} (size, horizon, seed) cells, "
                 f"the sweep's {len(have)}; missing {sorted(have - got)[:3]}, extra {sorted(got - have)[:3]}"
             )
-    keep = [r for r in base if (r["task"], r["confounding"], r["model"]) not in set(replaced)]
+    replaced_keys = set(replaced)
+    keep = [r for r in base if (r["task"], r["confounding"], r["model"]) not in replaced_keys]
     return keep + list(newer), replaced
 
 

@@ -238,10 +238,9 @@ def run_sweep(
         else:
             atomic_write_json(folder / ROWS_FOLDER / f"{cell.cell_id}.json", row)
             monitor.skipped(cell.cell_id)
-    deferred = set()
-    if max_cells is not None and len(todo) > max_cells:
-        deferred = {cell.cell_id for cell, _ in todo[max_cells:]}
-        monitor.deferred([cell.cell_id for cell, _ in todo[max_cells:]])
+    later = [cell.cell_id for cell, _ in todo[max_cells:]] if max_cells is not None else []
+    if later:
+        monitor.deferred(later)
         todo = todo[:max_cells]
     started = False
     try:
@@ -266,4 +265,5 @@ def run_sweep(
             import ray
 
             ray.shutdown()
+    deferred = set(later)
     return [row for row in read_rows(folder) if row["cell"] not in deferred]  # not a deferred cell's earlier failure

@@ -68,7 +68,8 @@ class BridgeWorldModel(WorldModel):
         :class:`~sb3_dpc.ope.estimators.dpc.DPCEstimator`)
     :param regression_weight: λ >= 0: after the warm start the training loss per member is the MMR loss plus λ x the
         squared error of h(s, a, w) against y (summed over the outputs, as the MMR loss is), and the held-out criterion
-        has the same λ term throughout, the warm start included; it anchors h to the (s, a, w) regression where the kernel moments carry little signal. Measured
+        has the same λ term throughout, the warm start included; it anchors h to the (s, a, w) regression where the
+        kernel moments carry little signal. Measured
         (``results/model_error/bridge_variants/``, 10k rows, seed 0): λ 0.03-0.3 cut the reward error 1.5-3.5x and
         Swimmer's state error 15-20 %, and raised HalfCheetah's state error 20-100 %, so the default is 0
     :param holdout_ratio: held-out fraction
