@@ -9,12 +9,15 @@ import torch as th
 from sb3_dpc.world_models.base import TensorDict, Transitions, WorldModel
 from sb3_dpc.world_models.kernels import STATISTICS, Statistic, median_bandwidth, mmr_loss, product_rbf_kernel
 from sb3_dpc.world_models.layers import EnsembleMLP, Normalizer
-from sb3_dpc.world_models.naive import MBPO_HIDDEN_SIZES, MBPO_WEIGHT_DECAYS
+from sb3_dpc.world_models.naive import MBPO_HIDDEN_SIZES, MBPO_WEIGHT_DECAYS, GaussianEnsemble
 from sb3_dpc.world_models.proxy_samplers import make_proxy_sampler, proxy_rows
 
 #: rows the median heuristic of a minibatch is computed on: its cost grows as rows^2, and 128 random rows
 #: give the median pairwise distance of standardised data to within a few percent (as a 512-row batch does)
 MEDIAN_HEURISTIC_ROWS = 128
+
+#: losses of the warm start: the squared error of h, or the Gaussian negative log-likelihood of a variance head
+WARM_START_LOSSES = ("mse", "nll")
 
 
 class BridgeWorldModel(WorldModel):
@@ -66,6 +69,11 @@ class BridgeWorldModel(WorldModel):
         analytic env at proxy noise 0.05 and 0.5, for the state and the reward (``results/model_error/warm_start.md``);
         it hurts where W is a weak proxy and the budget is short (the RHC estimator turns it off, see
         :class:`~sb3_dpc.ope.estimators.dpc.DPCEstimator`)
+    :param warm_start_loss: "mse": the warm start minimises the squared error of h; "nll": the network also has a
+        log-variance head (MBPO's :class:`~sb3_dpc.world_models.naive.GaussianEnsemble`) and the warm start minimises
+        the Gaussian negative log-likelihood, the naive model's learner on (s, a, w), which weights rows by their
+        inverse noise variance; the moment loss then acts on the mean head only (the variance head stays as the warm
+        start left it and is not used for prediction)
     :param regression_weight: λ >= 0: after the warm start the training loss per member is the MMR loss plus λ x the
         squared error of h(s, a, w) against y (summed over the outputs, as the MMR loss is), and the held-out criterion
         has the same λ term throughout, the warm start included; it anchors h to the (s, a, w) regression where the
@@ -83,7 +91,7 @@ class BridgeWorldModel(WorldModel):
     :param seed: seed of the model's torch generator
     """
 
-    network: EnsembleMLP
+    network: EnsembleMLP | GaussianEnsemble
 
     def __init__(
         self,
@@ -104,6 +112,7 @@ class BridgeWorldModel(WorldModel):
         proxy_sampler_kwargs: dict[str, Any] | None = None,
         discrete_action: bool = False,
         warm_start_steps: int = 500,
+        warm_start_loss: str = "mse",
         regression_weight: float = 0.0,
         holdout_ratio: float = 0.2,
         max_holdout: int = 5000,
@@ -147,6 +156,8 @@ class BridgeWorldModel(WorldModel):
             raise ValueError(f"n_proxy_samples must be >= 1, got {n_proxy_samples}")
         if warm_start_steps < 0:
             raise ValueError(f"warm_start_steps must be >= 0, got {warm_start_steps}")
+        if warm_start_loss not in WARM_START_LOSSES:
+            raise ValueError(f"warm_start_loss must be one of {WARM_START_LOSSES}, got {warm_start_loss!r}")
         if not regression_weight >= 0:
             raise ValueError(f"regression_weight must be >= 0, got {regression_weight}")
         self.proxy_w_dim = proxy_w_dim
@@ -158,17 +169,29 @@ class BridgeWorldModel(WorldModel):
         self.proxy_sampler_kwargs = proxy_sampler_kwargs
         self.discrete_action = discrete_action
         self.warm_start_steps = warm_start_steps
+        self.warm_start_loss = warm_start_loss
         self.regression_weight = regression_weight
         self.gradient_steps_done = 0
         self.proxy_w_sampler = make_proxy_sampler(proxy_sampler, **(proxy_sampler_kwargs or {}))
         self._setup_model()
         self.residual_var = th.ones(ensemble_size, self.output_dim, device=self.device)
 
-    def _build_network(self) -> EnsembleMLP:
+    def _build_network(self) -> EnsembleMLP | GaussianEnsemble:
         n_inputs = self.obs_dim + self.action_dim + self.proxy_w_dim
-        return EnsembleMLP(
+        network_class = GaussianEnsemble if self.warm_start_loss == "nll" else EnsembleMLP
+        return network_class(
             self.ensemble_size, n_inputs, self.output_dim, self.hidden_sizes, self.weight_decays, self._generator
         )
+
+    def _mean(self, inputs: th.Tensor, members: th.Tensor | None = None) -> th.Tensor:
+        """h of standardised inputs in standardised target units, (M, n, ds + 1) (the mean head of an "nll" network)."""
+        out = self.network(inputs, members)
+        return out[0] if isinstance(self.network, GaussianEnsemble) else out
+
+    def _weight_decay_loss(self) -> th.Tensor:
+        """The l2 term λ||θ||² of seed eq. 9."""
+        mlp = self.network.mlp if isinstance(self.network, GaussianEnsemble) else self.network
+        return mlp.weight_decay_loss()
 
     def _build_normalizers(self) -> dict[str, Normalizer]:
         return {
@@ -235,8 +258,16 @@ class BridgeWorldModel(WorldModel):
         return train, holdout
 
     def _training_loss(self, train: TensorDict, rows: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        residuals = train["targets"][rows] - self.network(train["inputs"][rows])
-        if self._warming_up():
+        warming_up = self._warming_up()
+        if warming_up and self.warm_start_loss == "nll":
+            # the warm start as the naive model's learner on (s, a, w): Gaussian NLL up to constants
+            mean, logvar = self.network(train["inputs"][rows])
+            member_losses = (((mean - train["targets"][rows]) ** 2) * th.exp(-logvar) + logvar).mean(dim=(1, 2))
+            self.gradient_steps_done += 1
+            loss = member_losses.sum() + self._weight_decay_loss() + self.network.logvar_bound_penalty()
+            return loss, member_losses
+        residuals = train["targets"][rows] - self._mean(train["inputs"][rows])
+        if warming_up:
             member_losses = (residuals**2).mean(dim=(1, 2))  # the warm start: the (s, a, w) regression
         else:
             with th.no_grad():
@@ -246,14 +277,14 @@ class BridgeWorldModel(WorldModel):
             if self.regression_weight > 0:
                 member_losses = member_losses + self.regression_weight * (residuals**2).sum(dim=2).mean(dim=1)
         self.gradient_steps_done += 1
-        return member_losses.sum() + self.network.weight_decay_loss(), member_losses
+        return member_losses.sum() + self._weight_decay_loss(), member_losses
 
     def _warming_up(self) -> bool:
         return self.gradient_steps_done < self.warm_start_steps
 
     def _holdout_residuals(self, holdout: TensorDict) -> th.Tensor:
         """(E, chunks, chunk_size, ds + 1) standardised held-out residuals of every member."""
-        predictions = self.network(holdout["inputs"]).view(self.ensemble_size, *holdout["targets"].shape)
+        predictions = self._mean(holdout["inputs"]).view(self.ensemble_size, *holdout["targets"].shape)
         return holdout["targets"] - predictions
 
     def _holdout_loss(self, holdout: TensorDict) -> th.Tensor:
@@ -283,7 +314,7 @@ class BridgeWorldModel(WorldModel):
         :return: (M, n, ds + 1) [Δs, r]
         """
         inputs = self.normalizers["inputs"](th.cat([obs, action, proxy_w], dim=-1))
-        return self.normalizers["targets"].inverse(self.network(inputs, members))
+        return self.normalizers["targets"].inverse(self._mean(inputs, members))
 
     def _member_moments(
         self, obs: th.Tensor, action: th.Tensor, rng: np.random.Generator, proxy_samples: int | None = None
