@@ -8,6 +8,10 @@ more variants fits only those (on the same data: collection is seeded).
         --variants 'mmr=' 'anchor 0.1=regression_weight:0.1' --seeds 0 1 2 \\
         --json results/model_error/bridge_variants.json --markdown results/model_error/bridge_variants.md
 
+``--agent RUN`` (a run folder of ``python -m sb3_dpc.run``, or an agent zip inside one, e.g. ``best_model.zip``) collects
+all three data sets with that agent's stochastic policy instead of the uniform random one: the state distribution of
+a training run, where the SB3 loop measures its models' error (``model/kstep_error_*``).
+
 A variant is ``label=key:value,key:value`` (the kwargs on top of the benchmark's CPU scale, ``CPU_MODEL_KWARGS``;
 an empty list is the default bridge); a cell is ``Task:key=value,...`` (env kwargs).
 """
@@ -24,6 +28,7 @@ from typing import Any
 import numpy as np
 import torch as th
 
+from sb3_dpc.data import Policy
 from sb3_dpc.model_error import CPU_MODEL_KWARGS, run_benchmark
 from sb3_dpc.utils import atomic_write_json, atomic_write_text, parse_key_values
 
@@ -47,7 +52,18 @@ def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
     return label, parse_key_values(_split(rest), "--variants")
 
 
+def agent_policy(path: str) -> tuple[Any, Policy]:
+    """The agent of a run (folder or zip) and its stochastic policy on raw observations, as a behaviour policy."""
+    from sb3_dpc.zoo.deployment import load_run
+
+    agent, config = load_run(path, device="cpu")
+    if config.get("normalize") or config.get("frame_stack"):
+        raise SystemExit(f"--agent: {path} was trained with normalize or frame_stack; only plain observations are supported")
+    return agent, lambda obs: agent.predict(obs, deterministic=False)[0]
+
+
 def markdown(rows: list[dict[str, Any]], command: str, horizons: list[int]) -> str:
+    behaviour = rows[0].get("behaviour", "uniform") if rows else "uniform"
     cells = list(dict.fromkeys(r["cell"] for r in rows))
     models = list(dict.fromkeys(r["model"] for r in rows))
     values: dict[tuple[str, str, int], list[float]] = defaultdict(list)
@@ -68,7 +84,9 @@ def markdown(rows: list[dict[str, Any]], command: str, horizons: list[int]) -> s
         "",
         f"k-step interventional MSE in standardised units (Monte-Carlo protocol), mean over seeds {seeds}; in brackets the "
         "mean over seeds of the per-seed ratio to naive. CPU scale: 5 members, 3 elites, 3 × 200, ≤ 1500 gradient steps, "
-        "patience 10 epochs (not counted during the bridge's warm start).",
+        "patience 10 epochs (not counted during the bridge's warm start). Behaviour policy: "
+        + ("uniform random" if behaviour == "uniform" else f"the stochastic policy of `{behaviour}`")
+        + ".",
     ]
     for horizon in horizons:
         lines += ["", f"## {horizon}-step", "", "| model | " + " | ".join(cells) + " |", "|---|" + "---|" * len(cells)]
@@ -90,13 +108,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--n-steps", type=int, default=10000)
     parser.add_argument("--horizons", nargs="+", type=int, default=[1, 5])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0])
+    parser.add_argument("--agent", default=None, help="behaviour policy: a trained run (folder or agent zip)")
     parser.add_argument("--json", required=True)
     parser.add_argument("--markdown", required=True)
     args = parser.parse_args(argv)
     th.set_num_threads(1)
+    agent, behaviour = agent_policy(args.agent) if args.agent else (None, None)
     variants = {label: ("dpc", kwargs) for label, kwargs in map(parse_variant, args.variants)}
     path = Path(args.json)
     rows: list[dict[str, Any]] = json.loads(path.read_text()) if path.exists() else []
+    behaviour_label = args.agent or "uniform"
+    mixed = {r.get("behaviour", "uniform") for r in rows} - {behaviour_label}
+    if mixed:
+        raise SystemExit(f"{path} holds rows of another behaviour policy ({sorted(mixed)}); use another --json")
     done = {(r["cell"], r["seed"], r["model"]) for r in rows}
     command = "python benchmarks/bridge_variants.py " + shlex.join(sys.argv[1:] if argv is None else argv)
     for seed in args.seeds:
@@ -105,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
             if not models:
                 continue
             task, env_kwargs = parse_cell(text)
+            if agent is not None:
+                agent.set_random_seed(seed)  # the policy's sampling
             new = run_benchmark(
                 [task],
                 ["paper"],
@@ -116,8 +142,9 @@ def main(argv: list[str] | None = None) -> int:
                 {"naive": CPU_MODEL_KWARGS, "dpc": CPU_MODEL_KWARGS},
                 progress=False,
                 variants=variants,
+                behaviour=behaviour,
             )
-            rows += [{**row, "cell": text} for row in new]
+            rows += [{**row, "cell": text, "behaviour": behaviour_label} for row in new]
             atomic_write_json(path, rows)
             atomic_write_text(args.markdown, markdown(rows, command, args.horizons))
             summary = ", ".join(f"{r['model']} {r['mse_standardised']:.4f}" for r in new if r["horizon"] == args.horizons[0])

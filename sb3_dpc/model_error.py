@@ -28,7 +28,7 @@ import torch as th
 from tqdm import tqdm
 
 import sb3_dpc  # noqa: F401  (registers the envs)
-from sb3_dpc.data import collect
+from sb3_dpc.data import Policy, collect
 from sb3_dpc.envs.confounding import CONFOUNDING_STRUCTURES
 from sb3_dpc.envs.registration import resolve_env_id
 from sb3_dpc.evaluation import PROTOCOLS, interventional_truth, kstep_error
@@ -73,6 +73,7 @@ def run_benchmark(
     protocol: str = "monte_carlo",
     n_rollouts: int = 32,
     variants: dict[str, tuple[str, dict[str, Any]]] | None = None,
+    behaviour: Policy | None = None,
 ) -> list[dict[str, Any]]:
     """
     Run the benchmark grid; returns one row per (task, confounding, model, n_steps, horizon, seed).
@@ -83,6 +84,9 @@ def run_benchmark(
     :param n_rollouts: sampled model rollouts per start under "monte_carlo"
     :param variants: further models by label: label -> (one of "naive", "adjusted", "dpc", its kwargs on top of that
         model's ``model_kwargs``), fitted on the confounded data; a label may then appear in ``models``
+    :param behaviour: the behaviour policy (obs -> agent action) of all three data sets (confounded, unconfounded,
+        held-out): default the uniform random policy; e.g. a trained agent's stochastic policy, for the state
+        distribution of a training run
     """
     env_kwargs, model_kwargs, variants = env_kwargs or {}, model_kwargs or {}, variants or {}
     for label, (kind, _) in variants.items():
@@ -109,13 +113,15 @@ def run_benchmark(
             for structure in confoundings:
                 for seed in seeds:
                     env = make_env(task, structure, episode_length, env_kwargs)
-                    data = {"confounded": collect(env, max_steps, seed)}
-                    held_out = collect(make_env(task, structure, episode_length, env_kwargs), eval_steps, seed + 10_000)
+                    data = {"confounded": collect(env, max_steps, seed, behaviour)}
+                    held_out = collect(
+                        make_env(task, structure, episode_length, env_kwargs), eval_steps, seed + 10_000, behaviour
+                    )
                     truth = interventional_truth(env, held_out, max_horizon, n_starts, mc_samples, seed)
                     obs_std = held_out.transitions.next_obs.std(axis=0)
                     if "oracle" in models:
                         plain = make_env(task, structure, episode_length, env_kwargs, action_confounding=0.0)
-                        data["unconfounded"] = collect(plain, max_steps, seed)
+                        data["unconfounded"] = collect(plain, max_steps, seed, behaviour)
                     obs_dim, action_dim = env.observation_space.shape[0], env.action_space.shape[0]
                     proxy_dim = data["confounded"].transitions.proxy_w.shape[1]
                     for model_name in models:

@@ -308,6 +308,32 @@ def test_bridge_warm_start_regresses_first_then_uses_the_moment_loss(
         tiny_model("bridge", warm_start_steps=-1)
 
 
+def test_nll_warm_start_fits_a_variance_head_then_the_moment_loss_on_the_mean(tiny_data: Transitions) -> None:
+    from sb3_dpc.world_models.kernels import mmr_loss
+    from sb3_dpc.world_models.naive import GaussianEnsemble
+
+    model = tiny_model("bridge", warm_start_steps=1, warm_start_loss="nll")
+    assert isinstance(model.network, GaussianEnsemble)
+    permutation = np.random.default_rng(0).permutation(tiny_data.n_transitions)
+    train, _ = model._prepare_fit(tiny_data, permutation[120:], permutation[:120])
+    rows = th.as_tensor(np.random.default_rng(1).integers(0, 480, size=(model.ensemble_size, 64)))
+    with th.no_grad():
+        mean, logvar = model.network(train["inputs"][rows])
+        targets = train["targets"][rows]
+        _, warm = model._training_loss(train, rows)  # the one warm-start step: the Gaussian NLL
+        th.testing.assert_close(warm, (((mean - targets) ** 2) * th.exp(-logvar) + logvar).mean(dim=(1, 2)))
+        kernel = model._kernel(train["instruments"][rows])
+        _, moment = model._training_loss(train, rows)  # then the MMR loss of the mean head's residuals
+        th.testing.assert_close(moment, mmr_loss(targets - mean, kernel, model.statistic))
+    # the moment phase leaves the variance head alone: no gradient reaches its log-variance bounds
+    model.optimizer.zero_grad()
+    model._training_loss(train, rows)[0].backward()
+    assert model.network.max_logvar.grad is None or not model.network.max_logvar.grad.any()
+    assert model.network.mlp.layers[0].weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match=r"warm_start_loss must be one of \('mse', 'nll'\)"):
+        tiny_model("bridge", warm_start_loss="mae")
+
+
 def test_regression_weight_adds_the_squared_error_to_the_moment_loss(tiny_data: Transitions) -> None:
     weight = 0.5
     plain, anchored = (tiny_model("bridge", warm_start_steps=0, regression_weight=w, seed=1) for w in (0.0, weight))
@@ -448,7 +474,13 @@ def test_bridge_rejects_data_without_its_proxies(tiny_data: Transitions) -> None
 
 @pytest.mark.parametrize(
     ("name", "kwargs"),
-    [("naive", {}), ("dpc", {}), ("dpc", {"proxy_sampler": "knn", "statistic": "V"}), ("adjusted", {"proxy_sampler": "knn"})],
+    [
+        ("naive", {}),
+        ("dpc", {}),
+        ("dpc", {"proxy_sampler": "knn", "statistic": "V"}),
+        ("dpc", {"warm_start_loss": "nll", "warm_start_steps": 2}),
+        ("adjusted", {"proxy_sampler": "knn"}),
+    ],
 )
 def test_save_load_round_trip(name: str, kwargs: dict[str, object], tiny_data: Transitions, tmp_path: Path) -> None:
     model = tiny_model(name, **kwargs)
