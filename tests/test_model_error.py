@@ -143,6 +143,32 @@ def test_variants_are_bridges_with_their_own_kwargs_on_the_same_data() -> None:
         model_error.run_benchmark(["Linear"], ["paper"], [300], [1], [0], ["anchor"])
 
 
+def test_a_behaviour_policy_collects_every_data_set(monkeypatch: pytest.MonkeyPatch) -> None:
+    tiny = {"ensemble_size": 2, "n_elites": 1, "hidden_sizes": [16], "weight_decays": [0, 0], "max_epochs": 2}
+    seen_actions = []
+
+    def recording_collect(env, n_steps, seed, policy=None):  # noqa: ANN001, ANN202 (collect's signature)
+        data = collect(env, n_steps, seed, policy)
+        seen_actions.append(data.agent_action)
+        return data
+
+    monkeypatch.setattr(model_error, "collect", recording_collect)
+    constant = np.array([0.25, -0.5], dtype=np.float32)
+    model_error.run_benchmark(
+        ["Linear"], ["paper"], [100], [1], [0], ["naive", "oracle"], {}, {"naive": tiny},
+        n_starts=5, mc_samples=5, eval_steps=100, progress=False, behaviour=lambda obs: constant,
+    )  # fmt: skip
+    assert len(seen_actions) == 3  # confounded, held-out, unconfounded
+    for actions in seen_actions:
+        np.testing.assert_array_equal(actions, np.broadcast_to(constant, actions.shape))
+    seen_actions.clear()
+    model_error.run_benchmark(
+        ["Linear"], ["paper"], [100], [1], [0], ["naive"], {}, {"naive": tiny},
+        n_starts=5, mc_samples=5, eval_steps=100, progress=False,
+    )  # fmt: skip
+    assert len({tuple(row) for row in seen_actions[0]}) > 1  # the default: uniform random actions
+
+
 @pytest.mark.parametrize("kappa", [1.0, 0.0])
 def test_bridge_and_naive_on_the_analytic_env(kappa: float) -> None:
     """ConfoundedLinear-v0 end to end (collect -> fit -> 1-step interventional error against the closed form)."""

@@ -73,7 +73,9 @@ class BridgeWorldModel(WorldModel):
         log-variance head (MBPO's :class:`~sb3_dpc.world_models.naive.GaussianEnsemble`) and the warm start minimises
         the Gaussian negative log-likelihood, the naive model's learner on (s, a, w), which weights rows by their
         inverse noise variance; the moment loss then acts on the mean head only (the variance head stays as the warm
-        start left it and is not used for prediction)
+        start left it and is not used for prediction). Measured (``results/model_error/bridge_variants/``, 10k rows, seed 0):
+        it helps where W nearly pins down U (Swimmer 0.0204 -> 0.0169, HalfCheetah 0.100 -> 0.096) and hurts where W is
+        noisy (3 of 4 cells at proxy noise 0.3 and 1.0), so the default is "mse"
     :param regression_weight: λ >= 0: after the warm start the training loss per member is the MMR loss plus λ x the
         squared error of h(s, a, w) against y (summed over the outputs, as the MMR loss is), and the held-out criterion
         has the same λ term throughout, the warm start included; it anchors h to the (s, a, w) regression where the
