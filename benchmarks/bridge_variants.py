@@ -109,6 +109,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--horizons", nargs="+", type=int, default=[1, 5])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0])
     parser.add_argument("--agent", default=None, help="behaviour policy: a trained run (folder or agent zip)")
+    parser.add_argument(
+        "--evaluation-actions",
+        choices=["data", "deterministic"],
+        default="data",
+        help="the truth's actions: the held-out data's, or (with --agent) the agent's deterministic ones at its states",
+    )
     parser.add_argument("--json", required=True)
     parser.add_argument("--markdown", required=True)
     args = parser.parse_args(argv)
@@ -117,7 +123,14 @@ def main(argv: list[str] | None = None) -> int:
     variants = {label: ("dpc", kwargs) for label, kwargs in map(parse_variant, args.variants)}
     path = Path(args.json)
     rows: list[dict[str, Any]] = json.loads(path.read_text()) if path.exists() else []
+    if args.evaluation_actions == "deterministic" and agent is None:
+        raise SystemExit("--evaluation-actions deterministic needs --agent")
+    evaluation_policy = (
+        (lambda obs: agent.predict(obs, deterministic=True)[0]) if args.evaluation_actions == "deterministic" else None
+    )
     behaviour_label = args.agent or "uniform"
+    if evaluation_policy is not None:
+        behaviour_label += ", evaluated on its deterministic actions"
     mixed = {r.get("behaviour", "uniform") for r in rows} - {behaviour_label}
     if mixed:
         raise SystemExit(f"{path} holds rows of another behaviour policy ({sorted(mixed)}); use another --json")
@@ -143,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
                 progress=False,
                 variants=variants,
                 behaviour=behaviour,
+                evaluation_policy=evaluation_policy,
             )
             rows += [{**row, "cell": text, "behaviour": behaviour_label} for row in new]
             atomic_write_json(path, rows)

@@ -18,6 +18,7 @@ The error at step k is the mean over start states and observation dimensions of 
 units (the seed's tables) and standardised (each coordinate divided by its std in the data).
 """
 
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -94,6 +95,7 @@ def interventional_truth(
     n_samples: int = 100,
     seed: int = 0,
     actions: np.ndarray | None = None,
+    action_policy: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> InterventionalTruth:
     """
     Draw ``n_starts`` start rows of ``data`` with ``horizon`` steps left in their episode and compute the oracle.
@@ -105,13 +107,20 @@ def interventional_truth(
     :param n_samples: M, Monte-Carlo copies per start
     :param seed: seeds the choice of starts and the oracle
     :param actions: (n_starts, k, action_dim) action sequences to use instead of the data's agent actions
+    :param action_policy: batched policy, (n, obs_dim) -> (n, action_dim): step j of each sequence is its action at the
+        data's observation j steps after the start (e.g. a trained agent's deterministic actions where it went), instead
+        of the data's agent actions; not together with ``actions``
     """
+    if actions is not None and action_policy is not None:
+        raise ValueError("pass actions or action_policy, not both")
     rng = np.random.default_rng(seed)
     eligible = data.start_indices(horizon)
     if len(eligible) == 0:
         raise ValueError(f"no start state in the data has {horizon} steps left in its episode; collect longer episodes")
     starts = np.sort(rng.choice(eligible, size=min(n_starts, len(eligible)), replace=False))
-    if actions is None:
+    if action_policy is not None:
+        actions = np.stack([np.asarray(action_policy(data.transitions.obs[starts + j])) for j in range(horizon)], axis=1)
+    elif actions is None:
         actions = data.action_sequences(starts, horizon)
     elif actions.shape[:2] != (len(starts), horizon):
         raise ValueError(f"actions must have shape ({len(starts)}, {horizon}, action_dim), got {actions.shape}")

@@ -74,6 +74,7 @@ def run_benchmark(
     n_rollouts: int = 32,
     variants: dict[str, tuple[str, dict[str, Any]]] | None = None,
     behaviour: Policy | None = None,
+    evaluation_policy: Policy | None = None,
 ) -> list[dict[str, Any]]:
     """
     Run the benchmark grid; returns one row per (task, confounding, model, n_steps, horizon, seed).
@@ -87,6 +88,8 @@ def run_benchmark(
     :param behaviour: the behaviour policy (obs -> agent action) of all three data sets (confounded, unconfounded,
         held-out): default the uniform random policy; e.g. a trained agent's stochastic policy, for the state
         distribution of a training run
+    :param evaluation_policy: batched policy whose actions at the held-out data's observations make the truth's action
+        sequences (e.g. a trained agent's deterministic actions, as the SB3 loop evaluates); default the data's actions
     """
     env_kwargs, model_kwargs, variants = env_kwargs or {}, model_kwargs or {}, variants or {}
     for label, (kind, _) in variants.items():
@@ -117,7 +120,9 @@ def run_benchmark(
                     held_out = collect(
                         make_env(task, structure, episode_length, env_kwargs), eval_steps, seed + 10_000, behaviour
                     )
-                    truth = interventional_truth(env, held_out, max_horizon, n_starts, mc_samples, seed)
+                    truth = interventional_truth(
+                        env, held_out, max_horizon, n_starts, mc_samples, seed, action_policy=evaluation_policy
+                    )
                     obs_std = held_out.transitions.next_obs.std(axis=0)
                     if "oracle" in models:
                         plain = make_env(task, structure, episode_length, env_kwargs, action_confounding=0.0)

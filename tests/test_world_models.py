@@ -511,6 +511,21 @@ def test_load_checks_the_saved_class(tiny_data: Transitions, tmp_path: Path) -> 
         BridgeWorldModel.load(tmp_path / "naive.pt")
 
 
+def test_a_state_saved_before_an_argument_existed_loads_with_its_default(tiny_data: Transitions) -> None:
+    model = tiny_model("bridge")
+    model.fit(tiny_data)
+    state = model.state_dict()
+    del state["kwargs"]["warm_start_loss"]  # as saved by the version before the argument was added
+    restored = tiny_model("bridge")
+    restored.load_state_dict(state)
+    obs, action = query_points(10)
+    np.testing.assert_array_equal(model.predict(obs, action)[0], restored.predict(obs, action)[0])
+    with pytest.raises(ValueError, match="does not fit"):  # a saved argument that differs still refuses
+        tiny_model("bridge", warm_start_steps=7).load_state_dict(state)
+    with pytest.raises(ValueError, match="does not fit"):  # and so does a new argument set to a non-default
+        tiny_model("bridge", warm_start_loss="nll").load_state_dict({**state, "network": {}})
+
+
 @pytest.mark.parametrize("name", ["naive", "dpc", "adjusted"])
 def test_seeded_fits_are_reproducible(name: str, tiny_data: Transitions) -> None:
     obs, action = query_points(20)

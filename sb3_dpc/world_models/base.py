@@ -504,6 +504,16 @@ class WorldModel(ABC):
         names = inspect.signature(type(self).__init__).parameters
         return {name: getattr(self, name) for name in names if name not in ("self", "device")}
 
+    def _with_defaults(self, kwargs: dict[str, Any]) -> dict[str, Any]:
+        """Saved constructor arguments completed by the defaults of arguments added since (models saved before them)."""
+        parameters = inspect.signature(type(self).__init__).parameters
+        added = {
+            name: parameter.default
+            for name, parameter in parameters.items()
+            if name not in kwargs and name not in ("self", "device") and parameter.default is not inspect.Parameter.empty
+        }
+        return {**added, **kwargs}
+
     def _extra_state(self) -> dict[str, Any]:
         """Model-specific state beyond the networks, normalisers, optimiser and elites."""
         return {}
@@ -537,7 +547,9 @@ class WorldModel(ABC):
         :param state: the payload
         :param strict: also require the same class and constructor arguments
         """
-        if strict and (state["class_name"] != type(self).__name__ or state["kwargs"] != self._constructor_kwargs()):
+        if strict and (
+            state["class_name"] != type(self).__name__ or self._with_defaults(state["kwargs"]) != self._constructor_kwargs()
+        ):
             raise ValueError(
                 f"state of a {state['class_name']} with {state['kwargs']} does not fit this {type(self).__name__} "
                 f"with {self._constructor_kwargs()}"
