@@ -133,7 +133,9 @@ def main(argv: list[str] | None = None) -> int:
         behaviour_label += ", evaluated on its deterministic actions"
     mixed = {r.get("behaviour", "uniform") for r in rows} - {behaviour_label}
     if mixed:
-        raise SystemExit(f"{path} holds rows of another behaviour policy ({sorted(mixed)}); use another --json")
+        raise SystemExit(
+            f"{path} holds rows of another behaviour policy ({sorted(mixed)}), not {behaviour_label!r}; use another --json"
+        )
     done = {(r["cell"], r["seed"], r["model"]) for r in rows}
     command = "python benchmarks/bridge_variants.py " + shlex.join(sys.argv[1:] if argv is None else argv)
     for seed in args.seeds:

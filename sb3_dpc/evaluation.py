@@ -120,6 +120,11 @@ def interventional_truth(
     starts = np.sort(rng.choice(eligible, size=min(n_starts, len(eligible)), replace=False))
     if action_policy is not None:
         actions = np.stack([np.asarray(action_policy(data.transitions.obs[starts + j])) for j in range(horizon)], axis=1)
+        if actions.shape != (len(starts), horizon, data.agent_action.shape[1]):
+            raise ValueError(
+                f"action_policy must map (n, obs_dim) observations to (n, {data.agent_action.shape[1]}) actions; the "
+                f"stacked sequences have shape {actions.shape}"
+            )
     elif actions is None:
         actions = data.action_sequences(starts, horizon)
     elif actions.shape[:2] != (len(starts), horizon):

@@ -169,6 +169,19 @@ def test_a_behaviour_policy_collects_every_data_set(monkeypatch: pytest.MonkeyPa
     assert len({tuple(row) for row in seen_actions[0]}) > 1  # the default: uniform random actions
 
 
+def test_the_truth_can_take_a_policy_s_actions_at_the_data_s_states() -> None:
+    env = gym.make(LINEAR_ENV_ID)
+    data = collect(env, 200, seed=0)
+    truth = interventional_truth(env, data, 3, 10, 5, seed=1, action_policy=lambda obs: 0.1 * obs[:, :2])
+    starts = np.array([np.flatnonzero((data.transitions.obs == start).all(axis=1))[0] for start in truth.start_obs])
+    for j in range(3):
+        np.testing.assert_allclose(truth.actions[:, j], 0.1 * data.transitions.obs[starts + j, :2], rtol=1e-6)
+    with pytest.raises(ValueError, match="not both"):
+        interventional_truth(env, data, 1, 5, 5, actions=np.zeros((5, 1, 2)), action_policy=lambda obs: obs[:, :2])
+    with pytest.raises(ValueError, match=r"to \(n, 2\) actions"):
+        interventional_truth(env, data, 1, 5, 5, action_policy=lambda obs: obs)
+
+
 @pytest.mark.parametrize("kappa", [1.0, 0.0])
 def test_bridge_and_naive_on_the_analytic_env(kappa: float) -> None:
     """ConfoundedLinear-v0 end to end (collect -> fit -> 1-step interventional error against the closed form)."""

@@ -332,6 +332,8 @@ def test_nll_warm_start_fits_a_variance_head_then_the_moment_loss_on_the_mean(ti
     assert model.network.mlp.layers[0].weight.grad.abs().sum() > 0
     with pytest.raises(ValueError, match=r"warm_start_loss must be one of \('mse', 'nll'\)"):
         tiny_model("bridge", warm_start_loss="mae")
+    with pytest.raises(ValueError, match="needs warm_start_steps >= 1"):
+        tiny_model("bridge", warm_start_loss="nll", warm_start_steps=0)
 
 
 def test_regression_weight_adds_the_squared_error_to_the_moment_loss(tiny_data: Transitions) -> None:

@@ -505,7 +505,11 @@ class WorldModel(ABC):
         return {name: getattr(self, name) for name in names if name not in ("self", "device")}
 
     def _with_defaults(self, kwargs: dict[str, Any]) -> dict[str, Any]:
-        """Saved constructor arguments completed by the defaults of arguments added since (models saved before them)."""
+        """
+        Saved constructor arguments completed by the defaults of arguments added since (models saved before them). The
+        defaults are compared as written in the signature: an argument added later must default to the value its
+        attribute holds (not a list an ``__init__`` turns into a tuple), or older states stop loading.
+        """
         parameters = inspect.signature(type(self).__init__).parameters
         added = {
             name: parameter.default
@@ -551,8 +555,8 @@ class WorldModel(ABC):
             state["class_name"] != type(self).__name__ or self._with_defaults(state["kwargs"]) != self._constructor_kwargs()
         ):
             raise ValueError(
-                f"state of a {state['class_name']} with {state['kwargs']} does not fit this {type(self).__name__} "
-                f"with {self._constructor_kwargs()}"
+                f"state of a {state['class_name']} with {self._with_defaults(state['kwargs'])} does not fit this "
+                f"{type(self).__name__} with {self._constructor_kwargs()}"
             )
         self.network.load_state_dict(state["network"])
         self.normalizers.load_state_dict(state["normalizers"])

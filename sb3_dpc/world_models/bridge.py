@@ -72,10 +72,11 @@ class BridgeWorldModel(WorldModel):
     :param warm_start_loss: "mse": the warm start minimises the squared error of h; "nll": the network also has a
         log-variance head (MBPO's :class:`~sb3_dpc.world_models.naive.GaussianEnsemble`) and the warm start minimises
         the Gaussian negative log-likelihood, the naive model's learner on (s, a, w), which weights rows by their
-        inverse noise variance; the moment loss then acts on the mean head only (the variance head stays as the warm
-        start left it and is not used for prediction). Measured (``results/model_error/bridge_variants/``, 10k rows, seed 0):
-        it helps where W nearly pins down U (Swimmer 0.0204 -> 0.0169, HalfCheetah 0.100 -> 0.096) and hurts where W is
-        noisy (3 of 4 cells at proxy noise 0.3 and 1.0), so the default is "mse"
+        inverse noise variance; the moment loss then acts on the mean head only (the variance head is not trained
+        further and never used for prediction). Measured (``results/model_error/bridge_variants/``, 10k rows, seed 0):
+        where W nearly pins down U it closes about a third of the gap to the adjusted model on Swimmer (0.0204 -> 0.0169;
+        adjusted 0.0110) and moves HalfCheetah within single-seed noise (0.100 -> 0.096); where W is noisy it is worse
+        in 3 of 4 cells (proxy noise 0.3 and 1.0), so the default is "mse"
     :param regression_weight: λ >= 0: after the warm start the training loss per member is the MMR loss plus λ x the
         squared error of h(s, a, w) against y (summed over the outputs, as the MMR loss is), and the held-out criterion
         has the same λ term throughout, the warm start included; it anchors h to the (s, a, w) regression where the
@@ -160,6 +161,8 @@ class BridgeWorldModel(WorldModel):
             raise ValueError(f"warm_start_steps must be >= 0, got {warm_start_steps}")
         if warm_start_loss not in WARM_START_LOSSES:
             raise ValueError(f"warm_start_loss must be one of {WARM_START_LOSSES}, got {warm_start_loss!r}")
+        if warm_start_loss == "nll" and warm_start_steps == 0:
+            raise ValueError('warm_start_loss="nll" needs warm_start_steps >= 1 (without a warm start it trains nothing)')
         if not regression_weight >= 0:
             raise ValueError(f"regression_weight must be >= 0, got {regression_weight}")
         self.proxy_w_dim = proxy_w_dim
