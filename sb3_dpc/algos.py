@@ -20,7 +20,7 @@ from sb3_dpc.buffers import ProxyReplayBuffer
 from sb3_dpc.callbacks import DPCDynamicsCallback
 from sb3_dpc.envs.termination import TerminationFn, never
 from sb3_dpc.rollouts import RolloutStrategy, check_rollout_strategy, check_schedule, make_rollout_strategy
-from sb3_dpc.world_models import WORLD_MODELS, make_world_model
+from sb3_dpc.world_models import WORLD_MODELS, WorldModel, make_world_model
 
 SelfSACDPC = TypeVar("SelfSACDPC", bound="SACDPC")
 
@@ -46,6 +46,11 @@ class SACDPC(SAC):
     :param oracle_env: optional env with the interventional oracle, for logging ``model/kstep_error_*``
     :param kstep_horizon: see :class:`DPCDynamicsCallback`
     :param kstep_eval_freq: see :class:`DPCDynamicsCallback`
+    :param reference_world_model: optional second world model ("naive", "adjusted" or "dpc"), fitted beside the one in
+        use on the same real data at every fit and evaluated on the same k-step truth (``model/reference_kstep_error_*``;
+        needs ``oracle_env``): an in-run comparison of two models on the states this policy visits, at the cost of a
+        second fit; it never feeds the rollouts and is not saved with the agent
+    :param reference_world_model_kwargs: its constructor kwargs (default: ``world_model_kwargs``)
     :param rollout_strategy: the host: "mbpo" (:class:`~sb3_dpc.rollouts.MBPORollout`), "m2ac"
         (:class:`~sb3_dpc.rollouts.M2ACRollout`) or "macura" (:class:`~sb3_dpc.rollouts.MACURARollout`)
     :param rollout_kwargs: the strategy's constructor arguments (M2AC: ``horizon``, ``penalty_coef``; MACURA:
@@ -70,13 +75,18 @@ class SACDPC(SAC):
         oracle_env: Any | None = None,
         kstep_horizon: int = 5,
         kstep_eval_freq: int = 10,
+        reference_world_model: str | None = None,
+        reference_world_model_kwargs: dict[str, Any] | None = None,
         rollout_strategy: str = "mbpo",
         rollout_kwargs: dict[str, Any] | None = None,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ):
-        if world_model not in WORLD_MODELS:
-            raise ValueError(f"world_model must be one of {list(WORLD_MODELS)}, got {world_model!r}")
+        for name, value in (("world_model", world_model), ("reference_world_model", reference_world_model)):
+            if value not in WORLD_MODELS and (name == "world_model" or value is not None):
+                raise ValueError(f"{name} must be one of {list(WORLD_MODELS)}, got {value!r}")
+        if reference_world_model is not None and oracle_env is None:
+            raise ValueError("reference_world_model is evaluated against the oracle: pass oracle_env too")
         check_rollout_strategy(rollout_strategy)
         replay_buffer_kwargs = {**(kwargs.pop("replay_buffer_kwargs", None) or {}), "real_ratio": real_ratio}
         kwargs.pop("replay_buffer_class", None)
@@ -101,6 +111,11 @@ class SACDPC(SAC):
         self.oracle_env = oracle_env
         self.kstep_horizon = kstep_horizon
         self.kstep_eval_freq = kstep_eval_freq
+        self.reference_world_model_name = reference_world_model
+        self.reference_world_model_kwargs = (
+            None if reference_world_model_kwargs is None else dict(reference_world_model_kwargs)
+        )
+        self.reference_world_model: WorldModel | None = None
         self.rollout_strategy_name = rollout_strategy
         self.rollout_kwargs = dict(rollout_kwargs or {})
         self.env_task: str | None = None  # the env's task (MACURA's per-task defaults), saved with the agent
@@ -132,14 +147,22 @@ class SACDPC(SAC):
         self.rollout_strategy = make_rollout_strategy(
             self.rollout_strategy_name, self.rollout_kwargs, rollout_schedule=self.rollout_schedule, task=self.env_task
         )
-        self.world_model = make_world_model(
-            self.world_model_name,
+        self.world_model = self._make_world_model(self.world_model_name, self.world_model_kwargs)
+        if self.reference_world_model_name is not None:
+            kwargs = (
+                self.world_model_kwargs if self.reference_world_model_kwargs is None else self.reference_world_model_kwargs
+            )
+            self.reference_world_model = self._make_world_model(self.reference_world_model_name, kwargs)
+
+    def _make_world_model(self, name: str, kwargs: dict[str, Any]) -> WorldModel:
+        return make_world_model(
+            name,
             int(np.prod(self.observation_space.shape)),
             int(np.prod(self.action_space.shape)),
             self.proxy_dim,
             device=self.device,
             seed=self.seed,
-            **self.world_model_kwargs,
+            **kwargs,
         )
 
     def make_dynamics_callback(self) -> DPCDynamicsCallback:
@@ -156,6 +179,7 @@ class SACDPC(SAC):
             oracle_env=self.oracle_env,
             kstep_horizon=self.kstep_horizon,
             kstep_eval_freq=self.kstep_eval_freq,
+            reference_world_model=self.reference_world_model,
             seed=self.seed,
             rollout_strategy=self.rollout_strategy,
             verbose=self.verbose,
@@ -181,7 +205,8 @@ class SACDPC(SAC):
         )
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "world_model", "oracle_env", "dynamics_callback", "rollout_strategy"]
+        excluded = ["world_model", "reference_world_model", "oracle_env", "dynamics_callback", "rollout_strategy"]
+        return [*super()._excluded_save_params(), *excluded]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, variables = super()._get_torch_save_params()

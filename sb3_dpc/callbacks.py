@@ -94,6 +94,10 @@ class DPCDynamicsCallback(BaseCallback):
     :param seed: seeds the rollouts
     :param verbose: as SB3's callbacks
     :param rollout_strategy: the host's rollout strategy (default: :class:`MBPORollout` with ``rollout_schedule``)
+    :param reference_world_model: optional second model, fitted after ``world_model`` on the same real data with the
+        same ``fit_kwargs`` at every fit, never used for rollouts; each k-step evaluation also scores it on the same
+        truth (the same start states and actions), logged as ``model/reference_kstep_error_<k>`` and kept in
+        :attr:`kstep_errors` as ``reference_kstep_error_<k>``: two models compared where this policy goes
     """
 
     def __init__(
@@ -115,6 +119,7 @@ class DPCDynamicsCallback(BaseCallback):
         seed: int | None = None,
         verbose: int = 0,
         rollout_strategy: RolloutStrategy | None = None,
+        reference_world_model: WorldModel | None = None,
     ):
         super().__init__(verbose)
         for name, value in (
@@ -127,7 +132,10 @@ class DPCDynamicsCallback(BaseCallback):
         ):
             if value < 1:
                 raise ValueError(f"{name} must be >= 1, got {value}")
+        if reference_world_model is not None and (reference_world_model is world_model or oracle_env is None):
+            raise ValueError("reference_world_model must be a second model (not world_model itself) and needs oracle_env")
         self.world_model = world_model
+        self.reference_world_model = reference_world_model
         self.model_train_freq = model_train_freq
         self.rollout_batch_size = rollout_batch_size
         self.rollout_schedule = check_schedule(rollout_schedule)
@@ -212,15 +220,14 @@ class DPCDynamicsCallback(BaseCallback):
             written = min((self.num_timesteps - self._last_fit_step) // buffer.n_envs, buffer.buffer_size)
             held_out = self.kstep_interventional_error(buffer, self._rows_since(buffer, written))
         if held_out:
-            self.kstep_errors.append(
-                {"timesteps": self.num_timesteps, "model_fitted_at": self._last_fit_step}
-                | {f"kstep_error_{k}": error for k, error in held_out.items()}
-            )
+            self.kstep_errors.append({"timesteps": self.num_timesteps, "model_fitted_at": self._last_fit_step} | held_out)
         self._last_fit_step = self.num_timesteps
         real = buffer.real_transitions()
         start = time.perf_counter()
         stats = self.world_model.fit(real, **self.fit_kwargs)
         fit_seconds = time.perf_counter() - start
+        if self.reference_world_model is not None:
+            self.reference_world_model.fit(real, **self.fit_kwargs)
         self.n_fits += 1
         start = time.perf_counter()
         result = self.rollout_strategy.rollout(
@@ -250,8 +257,8 @@ class DPCDynamicsCallback(BaseCallback):
         self.logger.record("model/total_rollout_seconds", self.total_rollout_seconds)
         self.logger.record("model/model_buffer_size", self.model_buffer.size() * self.model_buffer.n_envs)
         self.logger.record("model/skipped_fits", self.n_skipped_fits)
-        for k, error in (held_out or {}).items():
-            self.logger.record(f"model/kstep_error_{k}", error)
+        for key, error in (held_out or {}).items():
+            self.logger.record(f"model/{key}", error)
         self.logger.dump(self.num_timesteps)
 
     @staticmethod
@@ -260,7 +267,7 @@ class DPCDynamicsCallback(BaseCallback):
         slots = (buffer.pos - written + np.arange(written)) % buffer.buffer_size
         return (slots[:, None] * buffer.n_envs + np.arange(buffer.n_envs)).ravel()
 
-    def kstep_interventional_error(self, buffer: ProxyReplayBuffer, rows: np.ndarray | None = None) -> dict[int, float]:
+    def kstep_interventional_error(self, buffer: ProxyReplayBuffer, rows: np.ndarray | None = None) -> dict[str, float]:
         """
         The model's interventional error against the oracle from real states of the buffer, on the current policy's
         deterministic actions (chosen along the model's own rollout, then fixed open-loop for the truth). The loop
@@ -270,7 +277,9 @@ class DPCDynamicsCallback(BaseCallback):
 
         :param rows: candidate start rows (flat indices of ``real_transitions``; default: all); rows whose transition
             terminated are left out (their next state is no start state)
-        :return: {1: error at step 1, kstep_horizon: error at that step}
+        :return: ``kstep_error_1`` and ``kstep_error_<kstep_horizon>`` (the errors at those steps) and, with a
+            ``reference_world_model``, ``reference_kstep_error_1`` and ``reference_kstep_error_<kstep_horizon>`` (on the
+            same truth); {} when no start state is left
         """
         real = buffer.real_transitions()
         states = buffer.real_next_sim_states()
@@ -294,5 +303,11 @@ class DPCDynamicsCallback(BaseCallback):
             self.kstep_mc_samples,
             int(self.rng.integers(2**31)),
         )
-        error = kstep_error(self.world_model, truth)
-        return {1: float(error.mse[0]), self.kstep_horizon: float(error.mse[-1])}
+        models = {"": self.world_model} | (
+            {"reference_": self.reference_world_model} if self.reference_world_model is not None else {}
+        )
+        errors = {}
+        for prefix, model in models.items():
+            mse = kstep_error(model, truth).mse
+            errors |= {f"{prefix}kstep_error_1": float(mse[0]), f"{prefix}kstep_error_{self.kstep_horizon}": float(mse[-1])}
+        return errors

@@ -13,12 +13,14 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecNormalize
 
 import sb3_dpc  # noqa: F401
+import sb3_dpc.callbacks as callbacks_module
 from sb3_dpc.algos import SACDPC
 from sb3_dpc.buffers import ProxyReplayBuffer
 from sb3_dpc.callbacks import DPCDynamicsCallback
 from sb3_dpc.envs import LINEAR_ENV_ID
 from sb3_dpc.rollouts.mbpo import rollout_horizon
 from sb3_dpc.vec_env import ModelVecEnv
+from sb3_dpc.world_models import NaiveWorldModel
 
 TINY_MODEL = {"ensemble_size": 2, "n_elites": 1, "hidden_sizes": [16, 16], "weight_decays": [0.0, 0.0, 0.0]}
 TINY_AGENT = {
@@ -196,6 +198,39 @@ def test_held_out_oracle_error_every_kstep_eval_freq_fits() -> None:
     agent.learn(400)  # fits at 100, 200, 300, 400
     errors = agent.dynamics_callback.kstep_errors
     assert [(e["timesteps"], e["model_fitted_at"]) for e in errors] == [(200, 100), (400, 300)]
+
+
+def test_a_reference_model_is_fitted_beside_and_scored_on_the_same_truth(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
+    th.set_num_threads(1)
+    env = make_vec_env(LINEAR_ENV_ID, n_envs=1, seed=0)
+    agent = SACDPC("MlpPolicy", env, world_model="dpc", reference_world_model="naive", oracle_env=gym.make(LINEAR_ENV_ID),
+                   seed=0, kstep_eval_freq=1, device="cpu", **TINY_AGENT)  # fmt: skip
+    assert isinstance(agent.reference_world_model, NaiveWorldModel)
+    fitted_rows: list[int] = []
+    original_fit = agent.reference_world_model.fit
+    agent.reference_world_model.fit = lambda data, **kwargs: fitted_rows.append(len(data.obs)) or original_fit(data, **kwargs)
+    scored: list = []
+    original_error = callbacks_module.kstep_error
+    monkeypatch.setattr(
+        callbacks_module, "kstep_error", lambda model, truth: scored.append((model, truth)) or original_error(model, truth)
+    )
+    agent.learn(300)
+    assert fitted_rows == [100, 200, 300]  # at every fit, on the same real data as the world model in use
+    errors = agent.dynamics_callback.kstep_errors
+    assert [(e["timesteps"], e["model_fitted_at"]) for e in errors] == [(200, 100), (300, 200)]
+    assert all(
+        set(e) >= {"kstep_error_1", "kstep_error_5", "reference_kstep_error_1", "reference_kstep_error_5"} for e in errors
+    )
+    assert all(e["reference_kstep_error_1"] != e["kstep_error_1"] for e in errors)
+    # both models on one truth per evaluation: the same start states and actions
+    assert [model for model, _ in scored] == [agent.world_model, agent.reference_world_model] * 2
+    assert scored[0][1] is scored[1][1] and scored[2][1] is scored[3][1]
+    agent.save(tmp_path / "agent.zip")  # the reference is not saved; a loaded agent builds a fresh one
+    assert isinstance(SACDPC.load(tmp_path / "agent.zip", device="cpu").reference_world_model, NaiveWorldModel)
+    with pytest.raises(ValueError, match="reference_world_model must be one of"):
+        SACDPC("MlpPolicy", env, reference_world_model="linear", oracle_env=gym.make(LINEAR_ENV_ID), **TINY_AGENT)
+    with pytest.raises(ValueError, match="pass oracle_env too"):
+        SACDPC("MlpPolicy", env, reference_world_model="naive", **TINY_AGENT)
 
 
 def test_rows_since_a_fit_follow_the_ring_buffer() -> None:
