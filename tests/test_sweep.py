@@ -275,12 +275,16 @@ def test_in_run_model_error_table_takes_the_evaluation_nearest_each_step(tmp_pat
         row = json.loads(path.read_text())
         row["timing"]["kstep_errors"] = [
             {"timesteps": step, "model_fitted_at": step - 250, "kstep_error_1": error, "kstep_error_5": 2 * error}
+            | ({"reference_kstep_error_1": error / 4} if seed == 0 else {})  # a reference model in seed 0's run
             for step, error in entries
         ]
         path.write_text(json.dumps(row))
     (group,) = aggregate.group_rows(read_rows(tmp_path))[0]
     cells = {(e["algo"], e["step"], e["key"]): e for e in aggregate.in_run_model_errors(group, (1000, 10000, 20000))}
-    assert set(cells) == {("sac-dpc", step, key) for step in (10000, 20000) for key in ("kstep_error_1", "kstep_error_5")}
+    keys = ("kstep_error_1", "kstep_error_5", "reference_kstep_error_1")
+    assert set(cells) == {("sac-dpc", step, key) for step in (10000, 20000) for key in keys}
+    assert [e["key"] for e in aggregate.in_run_model_errors(group, (10000,))] == list(keys)  # the reference's last
+    assert cells[("sac-dpc", 10000, "reference_kstep_error_1")]["n_seeds"] == 1
     assert cells[("sac-dpc", 10000, "kstep_error_1")]["mean"] == pytest.approx(0.375)  # 1000: 2250 is too far
     assert cells[("sac-dpc", 10000, "kstep_error_5")]["timesteps"] == [9900, 10250]
     late = cells[("sac-dpc", 20000, "kstep_error_1")]

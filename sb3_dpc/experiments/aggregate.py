@@ -152,7 +152,8 @@ def in_run_model_errors(group: Group, steps: Sequence[int] = IN_RUN_ERROR_STEPS)
     """
     The seed's Table 3 analogue: the held-out k-step interventional error of each run's world model as the training
     run logged it (``timing["kstep_errors"]``, see :class:`~sb3_dpc.callbacks.DPCDynamicsCallback`), at the
-    evaluation nearest each of ``steps`` (within 10 % of it, or 500 steps), mean ± std over the seeds that have one.
+    evaluation nearest each of ``steps`` (within 10 % of it, or 500 steps), mean ± std over the seeds that have one;
+    with the runs' ``reference_kstep_error_*`` (a ``reference_world_model``) after their own keys.
 
     :return: one entry per (algo, step, key) with ``mean``, ``std``, ``n_seeds`` and the ``timesteps`` used; algos
         without a logged series (model-free, or no oracle) are left out
@@ -160,8 +161,8 @@ def in_run_model_errors(group: Group, steps: Sequence[int] = IN_RUN_ERROR_STEPS)
     out = []
     for algo, runs in group.runs.items():
         series = [row.get("timing", {}).get("kstep_errors") or [] for row in runs]
-        keys = sorted({key for run in series for entry in run for key in entry if key.startswith("kstep_error_")},
-                      key=lambda key: int(key.rsplit("_", 1)[1]))  # fmt: skip
+        keys = sorted({key for run in series for entry in run for key in entry if "kstep_error_" in key},
+                      key=lambda key: (key.startswith("reference_"), int(key.rsplit("_", 1)[1])))  # fmt: skip
         for target in steps:
             nearest = [min(run, key=lambda entry: abs(entry["timesteps"] - target)) for run in series if run]
             picked = [entry for entry in nearest if abs(entry["timesteps"] - target) <= max(0.1 * target, 500)]
