@@ -308,6 +308,21 @@ def test_bridge_warm_start_regresses_first_then_uses_the_moment_loss(
         tiny_model("bridge", warm_start_steps=-1)
 
 
+def test_refit_warm_steps_regress_at_the_start_of_every_fit(tiny_data: Transitions, monkeypatch: pytest.MonkeyPatch) -> None:
+    import sb3_dpc.world_models.bridge as bridge_module
+
+    calls = []
+    original = bridge_module.mmr_loss
+    monkeypatch.setattr(bridge_module, "mmr_loss", lambda *args, **kwargs: calls.append(1) or original(*args, **kwargs))
+    model = tiny_model("bridge", warm_start_steps=2, refit_warm_steps=1, batch_size=64)
+    model.fit(tiny_data, max_gradient_steps=3)  # the first warm start (2 steps), then one moment-loss step
+    assert len(calls) == 2 + 1  # the held-out U-statistic before and after the one epoch, and that step
+    model.fit(tiny_data, max_gradient_steps=3)  # one regression step again, then two moment-loss steps
+    assert len(calls) == 3 + 2 + 2
+    with pytest.raises(ValueError, match="refit_warm_steps must be >= 0"):
+        tiny_model("bridge", refit_warm_steps=-1)
+
+
 def test_nll_warm_start_fits_a_variance_head_then_the_moment_loss_on_the_mean(tiny_data: Transitions) -> None:
     from sb3_dpc.world_models.kernels import mmr_loss
     from sb3_dpc.world_models.naive import GaussianEnsemble

@@ -77,6 +77,10 @@ class BridgeWorldModel(WorldModel):
         where W nearly pins down U it closes about a third of the gap to the adjusted model on Swimmer (0.0204 -> 0.0169;
         adjusted 0.0110) and moves HalfCheetah within single-seed noise (0.100 -> 0.096); where W is noisy it is worse
         in 3 of 4 cells (proxy noise 0.3 and 1.0), so the default is "mse"
+    :param refit_warm_steps: gradient steps at the start of every fit after the first warm start is over that minimise
+        the warm-start loss again before the moment loss (0: none). In the SB3 loop each fit sees new states of the
+        changing policy, and the moment loss, with its kernel over (s, a, z), is a weak learner of how y depends on s:
+        without these steps the states that arrive after the warm start are learnt through the moment loss only
     :param regression_weight: λ >= 0: after the warm start the training loss per member is the MMR loss plus λ x the
         squared error of h(s, a, w) against y (summed over the outputs, as the MMR loss is), and the held-out criterion
         has the same λ term throughout, the warm start included; it anchors h to the (s, a, w) regression where the
@@ -116,6 +120,7 @@ class BridgeWorldModel(WorldModel):
         discrete_action: bool = False,
         warm_start_steps: int = 500,
         warm_start_loss: str = "mse",
+        refit_warm_steps: int = 0,
         regression_weight: float = 0.0,
         holdout_ratio: float = 0.2,
         max_holdout: int = 5000,
@@ -163,6 +168,8 @@ class BridgeWorldModel(WorldModel):
             raise ValueError(f"warm_start_loss must be one of {WARM_START_LOSSES}, got {warm_start_loss!r}")
         if warm_start_loss == "nll" and warm_start_steps == 0:
             raise ValueError('warm_start_loss="nll" needs warm_start_steps >= 1 (without a warm start it trains nothing)')
+        if refit_warm_steps < 0:
+            raise ValueError(f"refit_warm_steps must be >= 0, got {refit_warm_steps}")
         if not regression_weight >= 0:
             raise ValueError(f"regression_weight must be >= 0, got {regression_weight}")
         self.proxy_w_dim = proxy_w_dim
@@ -175,6 +182,8 @@ class BridgeWorldModel(WorldModel):
         self.discrete_action = discrete_action
         self.warm_start_steps = warm_start_steps
         self.warm_start_loss = warm_start_loss
+        self.refit_warm_steps = refit_warm_steps
+        self._fit_steps = 0  # gradient steps of the current fit
         self.regression_weight = regression_weight
         self.gradient_steps_done = 0
         self.proxy_w_sampler = make_proxy_sampler(proxy_sampler, **(proxy_sampler_kwargs or {}))
@@ -233,6 +242,7 @@ class BridgeWorldModel(WorldModel):
     def _prepare_fit(
         self, data: Transitions, train_rows: np.ndarray, holdout_rows: np.ndarray
     ) -> tuple[TensorDict, TensorDict]:
+        self._fit_steps = 0
         obs = th.as_tensor(data.obs, device=self.device)
         action = th.as_tensor(data.action, device=self.device)
         proxy_w = th.as_tensor(data.proxy_w, device=self.device)
@@ -269,6 +279,7 @@ class BridgeWorldModel(WorldModel):
             mean, logvar = self.network(train["inputs"][rows])
             member_losses = (((mean - train["targets"][rows]) ** 2) * th.exp(-logvar) + logvar).mean(dim=(1, 2))
             self.gradient_steps_done += 1
+            self._fit_steps += 1
             loss = member_losses.sum() + self._weight_decay_loss() + self.network.logvar_bound_penalty()
             return loss, member_losses
         residuals = train["targets"][rows] - self._mean(train["inputs"][rows])
@@ -282,10 +293,12 @@ class BridgeWorldModel(WorldModel):
             if self.regression_weight > 0:
                 member_losses = member_losses + self.regression_weight * (residuals**2).sum(dim=2).mean(dim=1)
         self.gradient_steps_done += 1
+        self._fit_steps += 1
         return member_losses.sum() + self._weight_decay_loss(), member_losses
 
     def _warming_up(self) -> bool:
-        return self.gradient_steps_done < self.warm_start_steps
+        first = self.gradient_steps_done < self.warm_start_steps
+        return first or self._fit_steps < self.refit_warm_steps
 
     def _holdout_residuals(self, holdout: TensorDict) -> th.Tensor:
         """(E, chunks, chunk_size, ds + 1) standardised held-out residuals of every member."""
