@@ -82,9 +82,12 @@ class SACDPC(SAC):
         _init_setup_model: bool = True,
         **kwargs: Any,
     ):
-        for name, value in (("world_model", world_model), ("reference_world_model", reference_world_model)):
-            if value not in WORLD_MODELS and (name == "world_model" or value is not None):
-                raise ValueError(f"{name} must be one of {list(WORLD_MODELS)}, got {value!r}")
+        if world_model not in WORLD_MODELS:
+            raise ValueError(f"world_model must be one of {list(WORLD_MODELS)}, got {world_model!r}")
+        if reference_world_model is not None and reference_world_model not in WORLD_MODELS:
+            raise ValueError(
+                f"reference_world_model must be one of {list(WORLD_MODELS)} or None, got {reference_world_model!r}"
+            )
         if reference_world_model is not None and oracle_env is None:
             raise ValueError("reference_world_model is evaluated against the oracle: pass oracle_env too")
         check_rollout_strategy(rollout_strategy)

@@ -9,7 +9,7 @@ import torch as th
 from sb3_dpc.world_models.base import TensorDict, Transitions, WorldModel
 from sb3_dpc.world_models.kernels import STATISTICS, Statistic, median_bandwidth, mmr_loss, product_rbf_kernel
 from sb3_dpc.world_models.layers import EnsembleMLP, Normalizer
-from sb3_dpc.world_models.naive import MBPO_HIDDEN_SIZES, MBPO_WEIGHT_DECAYS, GaussianEnsemble
+from sb3_dpc.world_models.naive import MBPO_HIDDEN_SIZES, MBPO_WEIGHT_DECAYS, GaussianEnsemble, gaussian_nll
 from sb3_dpc.world_models.proxy_samplers import make_proxy_sampler, proxy_rows
 
 #: rows the median heuristic of a minibatch is computed on: its cost grows as rows^2, and 128 random rows
@@ -274,12 +274,12 @@ class BridgeWorldModel(WorldModel):
 
     def _training_loss(self, train: TensorDict, rows: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         warming_up = self._warming_up()
+        self.gradient_steps_done += 1
+        self._fit_steps += 1
         if warming_up and self.warm_start_loss == "nll":
-            # the warm start as the naive model's learner on (s, a, w): Gaussian NLL up to constants
+            # the warm start as the naive model's learner on (s, a, w)
             mean, logvar = self.network(train["inputs"][rows])
-            member_losses = (((mean - train["targets"][rows]) ** 2) * th.exp(-logvar) + logvar).mean(dim=(1, 2))
-            self.gradient_steps_done += 1
-            self._fit_steps += 1
+            member_losses = gaussian_nll(mean, logvar, train["targets"][rows])
             loss = member_losses.sum() + self._weight_decay_loss() + self.network.logvar_bound_penalty()
             return loss, member_losses
         residuals = train["targets"][rows] - self._mean(train["inputs"][rows])
@@ -292,8 +292,6 @@ class BridgeWorldModel(WorldModel):
             member_losses = mmr_loss(residuals, kernel, self.statistic)
             if self.regression_weight > 0:
                 member_losses = member_losses + self.regression_weight * (residuals**2).sum(dim=2).mean(dim=1)
-        self.gradient_steps_done += 1
-        self._fit_steps += 1
         return member_losses.sum() + self._weight_decay_loss(), member_losses
 
     def _warming_up(self) -> bool:

@@ -14,6 +14,11 @@ MBPO_HIDDEN_SIZES = (200, 200, 200, 200)
 MBPO_WEIGHT_DECAYS = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)
 
 
+def gaussian_nll(mean: th.Tensor, logvar: th.Tensor, targets: th.Tensor) -> th.Tensor:
+    """(E,) Gaussian negative log-likelihood up to constants, averaged over rows and outputs (MBPO's model loss)."""
+    return (((mean - targets) ** 2) * th.exp(-logvar) + logvar).mean(dim=(1, 2))
+
+
 class GaussianEnsemble(nn.Module):
     """
     E MLPs each outputting a diagonal Gaussian over ``out_features`` targets, with learned, soft-clamped
@@ -159,8 +164,7 @@ class NaiveWorldModel(WorldModel):
 
     def _training_loss(self, train: TensorDict, rows: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         mean, logvar = self.network(train["inputs"][rows])
-        # Gaussian NLL up to constants, averaged over rows and outputs, summed over members (MBPO)
-        nll = (((mean - train["targets"][rows]) ** 2) * th.exp(-logvar) + logvar).mean(dim=(1, 2))
+        nll = gaussian_nll(mean, logvar, train["targets"][rows])  # summed over members below (MBPO)
         loss = nll.sum() + self.network.mlp.weight_decay_loss() + self.network.logvar_bound_penalty()
         return loss, nll
 
