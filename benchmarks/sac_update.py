@@ -1,10 +1,11 @@
 """
 What makes SB3's SAC gradient step cheaper on this CPU without changing the algorithm: torch threads, Adam's
-implementation (``foreach`` / ``fused``), ``torch.compile`` of the actor and the critics, flushing denormals. One
-SAC gradient step = SB3's ``SAC.train(gradient_steps=1)`` at the cpu preset's sizes (batch 256, two 256 x 256
-critics, Hopper's spaces), timed over ``--steps`` steps after a warm-up, each variant in a fresh process;
-``--repeats`` rounds over all variants (interleaved, so a slow spell of the machine hits every variant), the table
-gives the median.
+implementation (``foreach`` / ``fused``), ``torch.compile`` of the actor and the critics, flushing denormals; and
+the floor under all of them: the step's floating-point operations (counted with ``torch.utils.flop_counter``) over
+the machine's matrix-multiply rate at the step's largest shape (256 x 256 x 256). One SAC gradient step = SB3's
+``SAC.train(gradient_steps=1)`` at the cpu preset's sizes (batch 256, two 256 x 256 critics, Hopper's spaces), timed
+over ``--steps`` steps after a warm-up, each variant in a fresh process; ``--repeats`` rounds over all variants
+(interleaved, so a slow spell of the machine hits every variant), the table gives the median.
 
     python benchmarks/sac_update.py --out results/perf/sac_update.md
 """
@@ -31,6 +32,19 @@ VARIANTS = {
 
 def time_variant(variant: dict, steps: int) -> dict:
     """ms per SAC gradient step of one variant (in this process)."""
+    agent = _agent(variant)
+    start = time.perf_counter()
+    if variant.get("compile"):
+        for module in (agent.actor, agent.critic, agent.critic_target):
+            module.compile()
+    agent.train(gradient_steps=20, batch_size=256)  # warm-up (and compilation)
+    warm_up = time.perf_counter() - start
+    start = time.perf_counter()
+    agent.train(gradient_steps=steps, batch_size=256)
+    return {"ms_per_step": 1000 * (time.perf_counter() - start) / steps, "warm_up_seconds": warm_up}
+
+
+def _agent(variant: dict):
     import gymnasium as gym
     import torch as th
     from stable_baselines3 import SAC
@@ -44,15 +58,27 @@ def time_variant(variant: dict, steps: int) -> dict:
     agent = SAC("MlpPolicy", gym.make("ConfoundedHopper-v0"), batch_size=256, learning_starts=0, seed=0,
                 policy_kwargs=policy_kwargs, device="cpu")  # fmt: skip
     agent.learn(300)
+    return agent
+
+
+def compute_floor(threads: int, repeats: int = 2000) -> dict:
+    """FLOPs of one SAC gradient step, the rate of a 256 x 256 x 256 matmul, and the ms the FLOPs take at that rate."""
+    import torch as th
+    from torch.utils.flop_counter import FlopCounterMode
+
+    agent = _agent({"threads": threads})
+    agent.train(gradient_steps=5, batch_size=256)
+    with FlopCounterMode(display=False) as counter:
+        agent.train(gradient_steps=1, batch_size=256)
+    flops = counter.get_total_flops()
+    left, right = th.randn(256, 256), th.randn(256, 256)
+    for _ in range(100):
+        left @ right
     start = time.perf_counter()
-    if variant.get("compile"):
-        for module in (agent.actor, agent.critic, agent.critic_target):
-            module.compile()
-    agent.train(gradient_steps=20, batch_size=256)  # warm-up (and compilation)
-    warm_up = time.perf_counter() - start
-    start = time.perf_counter()
-    agent.train(gradient_steps=steps, batch_size=256)
-    return {"ms_per_step": 1000 * (time.perf_counter() - start) / steps, "warm_up_seconds": warm_up}
+    for _ in range(repeats):
+        left @ right
+    rate = 2 * 256**3 * repeats / (time.perf_counter() - start)
+    return {"flops": flops, "gflops_per_s": rate / 1e9, "floor_ms": 1000 * flops / rate}
 
 
 def main() -> None:
@@ -61,7 +87,11 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--out", default="results/perf/sac_update.md")
     parser.add_argument("--variant", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--floor-threads", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.floor_threads is not None:
+        print(json.dumps(compute_floor(args.floor_threads)))
+        return
     if args.variant is not None:
         print(json.dumps(time_variant(VARIANTS[args.variant], args.steps)))
         return
@@ -87,6 +117,28 @@ def main() -> None:
         warm_up = statistics.median(run["warm_up_seconds"] for run in results)
         lines.append(
             f"| {name} | {medians[name]:.2f} | {medians[name] / medians['plain, 1 thread']:.2f} | {every} | {warm_up:.1f} |"
+        )
+    lines += [
+        "",
+        "The floor: floating-point operations of one gradient step (``torch.utils.flop_counter``) over the rate of a",
+        "256 x 256 x 256 matmul on this machine (the step's largest shape), i.e. the ms the step would take if every",
+        "operation ran at matmul speed and Python, elementwise kernels and Adam cost nothing.",
+        "",
+        "| threads | MFLOP per gradient step | matmul GFLOP/s | floor ms | plain / floor | fused Adam / floor |",
+        "|---|---|---|---|---|---|",
+    ]
+    for threads in (1, 2):
+        env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+        worker = [sys.executable, __file__, "--floor-threads", str(threads)]
+        floor = json.loads(
+            subprocess.run(worker, check=True, stdout=subprocess.PIPE, text=True, env=env).stdout.strip().splitlines()[-1]
+        )
+        print("floor", threads, floor, flush=True)
+        suffix = "thread" if threads == 1 else "threads"
+        plain, fused = medians[f"plain, {threads} {suffix}"], medians[f"Adam fused, {threads} {suffix}"]
+        lines.append(
+            f"| {threads} | {floor['flops'] / 1e6:.0f} | {floor['gflops_per_s']:.0f} | {floor['floor_ms']:.2f} | "
+            f"{plain / floor['floor_ms']:.2f} | {fused / floor['floor_ms']:.2f} |"
         )
     tmp = f"{args.out}.tmp"
     with open(tmp, "w") as handle:

@@ -3,6 +3,9 @@
 # 5-member 3x200 world model refitted on at most 76.8k rows (300 x 256-row minibatches; the bridge: 150 x 512) every
 # 250 steps) with the host's own rollout rules (rollout_kwargs -> the rollout strategy); the full-scale settings are
 # in ../sac-dpc-macura.yml.
+# refit_warm_steps 50: every refit after the bridge's warm start begins with 50 steps of the (s, a, w) regression; in the
+# SB3 loop it cut the bridge's in-run 1-step error from 2.45x / 1.85x to 0.71x / 0.78x a naive model fitted beside it
+# (Hopper, seeds 0 / 1, 7k-15k steps; results/policy/in_run_reference/).
 default: &cpu-defaults
   policy: MlpPolicy
   n_timesteps: 20000
@@ -20,7 +23,7 @@ default: &cpu-defaults
   epoch_length: 1000
   model_retain_epochs: 1
   real_ratio: 0.0
-  world_model_kwargs: {ensemble_size: 5, n_elites: 3, hidden_sizes: [200, 200, 200], weight_decays: [2.5e-5, 5.0e-5, 7.5e-5, 1.0e-4]}
+  world_model_kwargs: {ensemble_size: 5, n_elites: 3, hidden_sizes: [200, 200, 200], weight_decays: [2.5e-5, 5.0e-5, 7.5e-5, 1.0e-4], refit_warm_steps: 50}
   model_fit_kwargs: {max_rows: 76800}
   eval_freq: 2000
   eval_episodes: 5
