@@ -1,8 +1,8 @@
 # sac-dpc at laptop scale: SAC on the bridge world model's rollouts. 16.8 minutes per run on a 2-core machine (one
 # full run, nothing else running: results/policy/main_job_20k_current.json; over the first 2 000 steps 21.6 env steps/s
 # on both cores, 15.6-16.9 on one: results/perf/) (20k env steps, 5 SAC updates per step, 5k-row rollouts, 5-member
-# 3x200 world model refitted on at most 76.8k rows (300 x 256-row minibatches; the bridge: 150 x 512) every 250 steps). The full-scale MBPO settings
-# are in ../sac-dpc.yml.
+# 3x200 world model refitted on at most 76.8k rows (300 x 256-row minibatches; the bridge: 150 x 512) every 250 steps).
+# The full-scale MBPO settings are in ../sac-dpc.yml.
 # refit_warm_steps 50: every refit after the bridge's warm start begins with 50 steps of the (s, a, w) regression; in the
 # SB3 loop it cut the bridge's in-run 1-step error from 2.45x / 1.85x to 0.71x / 0.78x a naive model fitted beside it
 # (Hopper, seeds 0 / 1, 7k-15k steps; results/policy/in_run_reference/).
