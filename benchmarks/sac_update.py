@@ -127,15 +127,15 @@ def main() -> None:
         "| threads | MFLOP per gradient step | matmul GFLOP/s | floor ms | plain / floor | fused Adam / floor |",
         "|---|---|---|---|---|---|",
     ]
-    for threads in (1, 2):
+    baselines = {1: ("plain, 1 thread", "Adam fused, 1 thread"), 2: ("plain, 2 threads", "Adam fused, 2 threads")}
+    for threads, (plain_name, fused_name) in baselines.items():
         env = dict(os.environ, OMP_NUM_THREADS=str(threads))
         worker = [sys.executable, __file__, "--floor-threads", str(threads)]
         floor = json.loads(
             subprocess.run(worker, check=True, stdout=subprocess.PIPE, text=True, env=env).stdout.strip().splitlines()[-1]
         )
         print("floor", threads, floor, flush=True)
-        suffix = "thread" if threads == 1 else "threads"
-        plain, fused = medians[f"plain, {threads} {suffix}"], medians[f"Adam fused, {threads} {suffix}"]
+        plain, fused = medians[plain_name], medians[fused_name]
         lines.append(
             f"| {threads} | {floor['flops'] / 1e6:.0f} | {floor['gflops_per_s']:.0f} | {floor['floor_ms']:.2f} | "
             f"{plain / floor['floor_ms']:.2f} | {fused / floor['floor_ms']:.2f} |"
