@@ -1,6 +1,7 @@
 """
 What makes SB3's SAC gradient step cheaper on this CPU without changing the algorithm: torch threads, Adam's
-implementation (``foreach`` / ``fused``), ``torch.compile`` of the actor and the critics, flushing denormals; and
+implementation (``foreach`` / ``fused``), ``torch.compile`` of the actor and the critics, flushing denormals, skipping
+the critic's weight gradients in the actor loss (which SB3 computes and discards); and
 the floor under all of them: the step's floating-point operations (counted with ``torch.utils.flop_counter``) over
 the machine's matrix-multiply rate at the step's largest shape (256 x 256 x 256). One SAC gradient step = SB3's
 ``SAC.train(gradient_steps=1)`` at the cpu preset's sizes (batch 256, two 256 x 256 critics, Hopper's spaces), timed
@@ -11,6 +12,7 @@ over ``--steps`` steps after a warm-up, each variant in a fresh process; ``--rep
 """
 
 import argparse
+import contextlib
 import json
 import os
 import shlex
@@ -27,20 +29,30 @@ VARIANTS = {
     "Adam fused, 2 threads": {"threads": 2, "optimizer_kwargs": {"fused": True}},
     "flush denormals, 1 thread": {"threads": 1, "flush_denormal": True},
     "torch.compile (actor, critics), 1 thread": {"threads": 1, "compile": True},
+    "critic frozen in the actor loss, 1 thread": {"threads": 1, "freeze_critic": True},
+    "critic frozen in the actor loss, Adam fused, 2 threads": {
+        "threads": 2,
+        "optimizer_kwargs": {"fused": True},
+        "freeze_critic": True,
+    },
 }
 
 
 def time_variant(variant: dict, steps: int) -> dict:
     """ms per SAC gradient step of one variant (in this process)."""
+    from sb3_dpc.sac_step import critic_frozen_in_actor_loss
+
     agent = _agent(variant)
     start = time.perf_counter()
     if variant.get("compile"):
         for module in (agent.actor, agent.critic, agent.critic_target):
             module.compile()
-    agent.train(gradient_steps=20, batch_size=256)  # warm-up (and compilation)
-    warm_up = time.perf_counter() - start
-    start = time.perf_counter()
-    agent.train(gradient_steps=steps, batch_size=256)
+    frozen = critic_frozen_in_actor_loss(agent) if variant.get("freeze_critic") else contextlib.nullcontext()
+    with frozen:
+        agent.train(gradient_steps=20, batch_size=256)  # warm-up (and compilation)
+        warm_up = time.perf_counter() - start
+        start = time.perf_counter()
+        agent.train(gradient_steps=steps, batch_size=256)
     return {"ms_per_step": 1000 * (time.perf_counter() - start) / steps, "warm_up_seconds": warm_up}
 
 
@@ -66,11 +78,16 @@ def compute_floor(threads: int, repeats: int = 2000) -> dict:
     import torch as th
     from torch.utils.flop_counter import FlopCounterMode
 
+    from sb3_dpc.sac_step import critic_frozen_in_actor_loss
+
     agent = _agent({"threads": threads})
     agent.train(gradient_steps=5, batch_size=256)
     with FlopCounterMode(display=False) as counter:
         agent.train(gradient_steps=1, batch_size=256)
     flops = counter.get_total_flops()
+    with FlopCounterMode(display=False) as counter, critic_frozen_in_actor_loss(agent):
+        agent.train(gradient_steps=1, batch_size=256)
+    frozen_flops = counter.get_total_flops()
     left, right = th.randn(256, 256), th.randn(256, 256)
     for _ in range(100):
         left @ right
@@ -78,7 +95,7 @@ def compute_floor(threads: int, repeats: int = 2000) -> dict:
     for _ in range(repeats):
         left @ right
     rate = 2 * 256**3 * repeats / (time.perf_counter() - start)
-    return {"flops": flops, "gflops_per_s": rate / 1e9, "floor_ms": 1000 * flops / rate}
+    return {"flops": flops, "frozen_flops": frozen_flops, "gflops_per_s": rate / 1e9, "floor_ms": 1000 * flops / rate}
 
 
 def main() -> None:
@@ -124,8 +141,9 @@ def main() -> None:
         "256 x 256 x 256 matmul on this machine (the step's largest shape), i.e. the ms the step would take if every",
         "operation ran at matmul speed and Python, elementwise kernels and Adam cost nothing.",
         "",
-        "| threads | MFLOP per gradient step | matmul GFLOP/s | floor ms | plain / floor | fused Adam / floor |",
-        "|---|---|---|---|---|---|",
+        "| threads | MFLOP per gradient step | critic frozen in the actor loss | matmul GFLOP/s | floor ms | plain / floor |"
+        " fused Adam / floor |",
+        "|---|---|---|---|---|---|---|",
     ]
     baselines = {1: ("plain, 1 thread", "Adam fused, 1 thread"), 2: ("plain, 2 threads", "Adam fused, 2 threads")}
     for threads, (plain_name, fused_name) in baselines.items():
@@ -137,7 +155,8 @@ def main() -> None:
         print("floor", threads, floor, flush=True)
         plain, fused = medians[plain_name], medians[fused_name]
         lines.append(
-            f"| {threads} | {floor['flops'] / 1e6:.0f} | {floor['gflops_per_s']:.0f} | {floor['floor_ms']:.2f} | "
+            f"| {threads} | {floor['flops'] / 1e6:.0f} | {floor['frozen_flops'] / 1e6:.0f} | {floor['gflops_per_s']:.0f} | "
+            f"{floor['floor_ms']:.2f} | "
             f"{plain / floor['floor_ms']:.2f} | {fused / floor['floor_ms']:.2f} |"
         )
     tmp = f"{args.out}.tmp"

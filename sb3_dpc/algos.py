@@ -20,6 +20,7 @@ from sb3_dpc.buffers import ProxyReplayBuffer
 from sb3_dpc.callbacks import DPCDynamicsCallback
 from sb3_dpc.envs.termination import TerminationFn, never
 from sb3_dpc.rollouts import RolloutStrategy, check_rollout_strategy, check_schedule, make_rollout_strategy
+from sb3_dpc.sac_step import critic_frozen_in_actor_loss
 from sb3_dpc.world_models import WORLD_MODELS, WorldModel, make_world_model
 
 SelfSACDPC = TypeVar("SelfSACDPC", bound="SACDPC")
@@ -206,6 +207,11 @@ class SACDPC(SAC):
         return super().learn(
             total_timesteps, CallbackList(callbacks), log_interval, tb_log_name, reset_num_timesteps, progress_bar
         )
+
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        # SB3's SAC updates, without the critic weight gradients of the actor loss that SB3 computes and discards
+        with critic_frozen_in_actor_loss(self):
+            super().train(gradient_steps, batch_size)
 
     def _excluded_save_params(self) -> list[str]:
         excluded = ["world_model", "reference_world_model", "oracle_env", "dynamics_callback", "rollout_strategy"]

@@ -1,3 +1,4 @@
+import contextlib
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -11,6 +12,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecNormalize
+from torch.utils.flop_counter import FlopCounterMode
 
 import sb3_dpc  # noqa: F401
 import sb3_dpc.callbacks as callbacks_module
@@ -19,6 +21,7 @@ from sb3_dpc.buffers import ProxyReplayBuffer
 from sb3_dpc.callbacks import DPCDynamicsCallback
 from sb3_dpc.envs import LINEAR_ENV_ID
 from sb3_dpc.rollouts.mbpo import rollout_horizon
+from sb3_dpc.sac_step import critic_frozen_in_actor_loss
 from sb3_dpc.vec_env import ModelVecEnv
 from sb3_dpc.world_models import NaiveWorldModel
 
@@ -187,6 +190,61 @@ def test_fused_adam_of_the_zoo_configs_gives_the_plain_updates() -> None:
     for plain, fused in zip(agents[0].policy.parameters(), agents[1].policy.parameters(), strict=True):
         np.testing.assert_allclose(plain.detach().numpy(), fused.detach().numpy(), rtol=1e-4, atol=1e-5)
     assert any(group.get("fused") for group in agents[1].actor.optimizer.param_groups)
+
+
+def _twin_agents(agent_class: type, **kwargs) -> list:
+    """Two identical agents with the same filled buffer and no update yet (learning_starts above the steps run)."""
+    agents = []
+    for _ in range(2):
+        agent = agent_class("MlpPolicy", gym.make(LINEAR_ENV_ID), learning_starts=1000, batch_size=64, seed=0,
+                            device="cpu", policy_kwargs={"net_arch": [32, 32]}, **kwargs)  # fmt: skip
+        agent.learn(200)
+        agents.append(agent)
+    return agents
+
+
+def _same_parameters(first, second) -> bool:
+    modules = ("actor", "critic", "critic_target")
+    return th.equal(first.log_ent_coef, second.log_ent_coef) and all(
+        th.equal(a, b)
+        for module in modules
+        for a, b in zip(getattr(first, module).parameters(), getattr(second, module).parameters(), strict=True)
+    )
+
+
+def test_critic_frozen_in_the_actor_loss_gives_sb3s_updates_with_fewer_flops() -> None:
+    th.set_num_threads(1)
+    plain, frozen = _twin_agents(SAC)
+    flops = []
+    for agent, context in ((plain, contextlib.nullcontext()), (frozen, critic_frozen_in_actor_loss(frozen))):
+        th.manual_seed(1)
+        np.random.seed(1)
+        with FlopCounterMode(display=False) as counter, context:
+            agent.train(gradient_steps=10, batch_size=64)
+        flops.append(counter.get_total_flops())
+    assert _same_parameters(plain, frozen)  # bitwise: the actor's gradients do not depend on the critic's
+    assert flops[1] < 0.95 * flops[0]
+    # on exit the optimisers are SB3's and the critic trains as before
+    assert "step" not in vars(frozen.critic.optimizer) and "step" not in vars(frozen.actor.optimizer)
+    assert all(param.requires_grad for param in frozen.critic.parameters())
+    frozen.train(gradient_steps=1, batch_size=64)
+    assert all(param.grad is not None for param in frozen.critic.parameters())
+
+
+def test_sacdpc_makes_sb3s_sac_updates() -> None:
+    """SACDPC.train (critic frozen in the actor loss) and SB3's SAC.train make the same updates from the same buffer."""
+    th.set_num_threads(1)
+    agents = _twin_agents(SACDPC, world_model="naive", model_train_freq=100, rollout_batch_size=50, real_ratio=1.0,
+                          world_model_kwargs=TINY_MODEL, model_fit_kwargs={"max_epochs": 2})  # fmt: skip
+    flops = []
+    for agent, train in zip(agents, (SAC.train, SACDPC.train), strict=True):
+        th.manual_seed(1)
+        np.random.seed(1)
+        with FlopCounterMode(display=False) as counter:
+            train(agent, gradient_steps=10, batch_size=64)
+        flops.append(counter.get_total_flops())
+    assert _same_parameters(*agents)
+    assert flops[1] < 0.95 * flops[0]
 
 
 def test_held_out_oracle_error_every_kstep_eval_freq_fits() -> None:
