@@ -1,5 +1,5 @@
 # sac-mbpo-oracle at laptop scale: the naive ensemble trained in the kappa = 0 env. About 16 minutes per run on a
-# 2-core machine, 21 on one core (measured rates over the first 2 000 steps: 21.6 env steps/s on both cores, 15.6-16.9
+# 2-core machine, 21 on one core (measured rates over the first 2 000 steps: 21.6-22.2 env steps/s on both cores, 15.6-16.9
 # on one; results/perf/) (20k env steps, 5 SAC updates per step, 5k-row rollouts, 5-member 3x200 world model refitted
 # on at most 76.8k rows (300 x 256-row minibatches; the bridge: 150 x 512) every 250 steps). The full-scale MBPO
 # settings are in ../sac-mbpo-oracle.yml.
