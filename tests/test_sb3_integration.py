@@ -177,30 +177,30 @@ def test_sacdpc_end_to_end_on_linear(world_model: str, tmp_path) -> None:
     assert path.stat().st_size < 2_000_000
 
 
+def _agent_with_filled_buffer(agent_class: type, optimizer_kwargs: dict | None = None, **kwargs):
+    """200 env steps and no update yet (learning_starts above them): every call gives the same buffer and weights."""
+    policy_kwargs = {"net_arch": [32, 32], "optimizer_kwargs": optimizer_kwargs or {}}
+    agent = agent_class("MlpPolicy", gym.make(LINEAR_ENV_ID), learning_starts=1000, batch_size=64, seed=0, device="cpu",
+                        policy_kwargs=policy_kwargs, **kwargs)  # fmt: skip
+    agent.learn(200)
+    return agent
+
+
+def _twin_agents(agent_class: type, **kwargs) -> list:
+    return [_agent_with_filled_buffer(agent_class, **kwargs) for _ in range(2)]
+
+
 def test_fused_adam_of_the_zoo_configs_gives_the_plain_updates() -> None:
     """The configs' fused Adam (a faster kernel on this CPU) makes the same SAC updates as SB3's default Adam."""
     th.set_num_threads(1)
     agents = []
     for optimizer_kwargs in ({}, {"fused": True}):
-        agent = SAC("MlpPolicy", gym.make(LINEAR_ENV_ID), learning_starts=1000, batch_size=64, seed=0, device="cpu",
-                    policy_kwargs={"net_arch": [32, 32], "optimizer_kwargs": optimizer_kwargs})  # fmt: skip
-        agent.learn(200)  # the same buffer: no update before learning_starts
-        agent.train(gradient_steps=20, batch_size=64)
+        agent = _agent_with_filled_buffer(SAC, optimizer_kwargs)
+        agent.train(gradient_steps=20, batch_size=64)  # from the global RNG state its seeded construction left
         agents.append(agent)
     for plain, fused in zip(agents[0].policy.parameters(), agents[1].policy.parameters(), strict=True):
         np.testing.assert_allclose(plain.detach().numpy(), fused.detach().numpy(), rtol=1e-4, atol=1e-5)
     assert any(group.get("fused") for group in agents[1].actor.optimizer.param_groups)
-
-
-def _twin_agents(agent_class: type, **kwargs) -> list:
-    """Two identical agents with the same filled buffer and no update yet (learning_starts above the steps run)."""
-    agents = []
-    for _ in range(2):
-        agent = agent_class("MlpPolicy", gym.make(LINEAR_ENV_ID), learning_starts=1000, batch_size=64, seed=0,
-                            device="cpu", policy_kwargs={"net_arch": [32, 32]}, **kwargs)  # fmt: skip
-        agent.learn(200)
-        agents.append(agent)
-    return agents
 
 
 def _same_parameters(first, second) -> bool:
