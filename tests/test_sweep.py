@@ -292,6 +292,37 @@ def test_in_run_model_error_table_takes_the_evaluation_nearest_each_step(tmp_pat
     write_report(tmp_path, reps=100, command="python -m sb3_dpc.report X")
     text = (tmp_path / "report" / "report.md").read_text()
     assert "| sac-dpc | kstep_error_1 | 0.375 ± 0.12 (2) | 0.25 ± 0 (1) |" in text
+    # over the run from 7k: seed 0 (0.5 + 0.25) / 2, seed 1 (0.25 + 5.0) / 2; the 2250 evaluations are before it
+    means = {(m["algo"], m["key"]): m for m in aggregate.in_run_error_means(group, 7000)}
+    assert means[("sac-dpc", "kstep_error_1")]["per_seed"] == pytest.approx({0: 0.375, 1: 2.625})
+    assert means[("sac-dpc", "kstep_error_1")]["mean"] == pytest.approx(1.5)
+    assert means[("sac-dpc", "kstep_error_5")]["std"] == pytest.approx(2.25)
+    assert means[("sac-dpc", "reference_kstep_error_1")]["n_seeds"] == 1
+    assert means[("sac-dpc", "kstep_error_1")]["n_evaluations"] == [2, 2]
+    assert aggregate.in_run_error_means(group, 0)[0]["per_seed"] == pytest.approx({0: 9.75 / 3, 1: 12.25 / 3})
+    assert "| sac-dpc | 1.5 ± 1.1 (2) [0.375 / 2.62] | 3 ± 2.2 (2) [0.75 / 5.25] | 0.09375 ± 0 (1) [0.0938] |" in text
+    with pytest.raises(ValueError, match="start must be >= 0"):
+        aggregate.in_run_error_means(group, -1)
+    with pytest.raises(ValueError, match="--in-run-from must be >= 0"):
+        write_report(tmp_path, reps=100, in_run_from=-1)
+
+
+def test_host_ratios_pair_each_bridge_with_its_naive_host() -> None:
+    def run(algo: str, seed: int, errors: list[float]) -> dict:
+        logged = [{"timesteps": 8000 + 1000 * i, "kstep_error_1": e} for i, e in enumerate(errors)]
+        return {"algo": algo, "seed": seed, "timing": {"kstep_errors": logged}}
+
+    group = aggregate.Group("T", "", {
+        "sac-mbpo": [run("sac-mbpo", 0, [0.4, 0.2]), run("sac-mbpo", 1, [0.2])],
+        "sac-dpc": [run("sac-dpc", 0, [0.1, 0.3])],
+        "sac-dpc-m2ac": [run("sac-dpc-m2ac", 0, [0.1])],  # its naive host is not in the group
+    })  # fmt: skip
+    means = aggregate.in_run_error_means(group)
+    ratios = aggregate.host_ratios(means, {"sac-mbpo": 10.0, "sac-dpc": 12.0, "sac-dpc-m2ac": 5.0})
+    assert ratios == [{
+        "bridge": "sac-dpc", "naive": "sac-mbpo", "error_ratio": pytest.approx({"kstep_error_1": 0.2 / 0.25}),
+        "ms_per_env_step_ratio": pytest.approx(1.2),
+    }]  # fmt: skip
 
 
 def test_progress_bar_on_a_terminal(tmp_path) -> None:

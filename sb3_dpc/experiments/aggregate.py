@@ -19,6 +19,16 @@ from rliable import metrics
 #: env steps of the in-run model-error table (the seed's Table 3 layout)
 IN_RUN_ERROR_STEPS: tuple[int, ...] = (1000, 10000, 20000, 30000)
 
+#: first env step of the in-run error averaged over a run: the model fits before it are on a few thousand rows
+IN_RUN_MEAN_FROM: int = 7000
+
+#: (the bridge, the naive model) in each host: the pairs of the in-run error's bridge / naive ratios
+HOST_PAIRS: tuple[tuple[str, str], ...] = (
+    ("sac-dpc", "sac-mbpo"),
+    ("sac-dpc-m2ac", "sac-m2ac"),
+    ("sac-dpc-macura", "sac-macura"),
+)
+
 #: (sac-dpc vs sac-mbpo, and vs the unconfounded reference), the comparisons the issue asks for
 DEFAULT_PAIRS: tuple[tuple[str, str], ...] = (("sac-dpc", "sac-mbpo"), ("sac-dpc", "sac-mbpo-oracle"))
 
@@ -161,8 +171,7 @@ def in_run_model_errors(group: Group, steps: Sequence[int] = IN_RUN_ERROR_STEPS)
     out = []
     for algo, runs in group.runs.items():
         series = [row.get("timing", {}).get("kstep_errors") or [] for row in runs]
-        keys = sorted({key for run in series for entry in run for key in entry if "kstep_error_" in key},
-                      key=lambda key: (key.startswith("reference_"), int(key.rsplit("_", 1)[1])))  # fmt: skip
+        keys = _error_keys(series)
         for target in steps:
             nearest = [min(run, key=lambda entry: abs(entry["timesteps"] - target)) for run in series if run]
             picked = [entry for entry in nearest if abs(entry["timesteps"] - target) <= max(0.1 * target, 500)]
@@ -174,4 +183,59 @@ def in_run_model_errors(group: Group, steps: Sequence[int] = IN_RUN_ERROR_STEPS)
                         "std": float(np.std(values)), "n_seeds": len(values),
                         "timesteps": sorted(entry["timesteps"] for entry in picked if key in entry),
                     })  # fmt: skip
+    return out
+
+
+def _error_keys(series: list[list[dict[str, Any]]]) -> list[str]:
+    """The logged ``*kstep_error_<k>`` keys, by horizon, a reference model's after the run's own."""
+    keys = {key for run in series for entry in run for key in entry if "kstep_error_" in key}
+    return sorted(keys, key=lambda key: (key.startswith("reference_"), int(key.rsplit("_", 1)[1])))
+
+
+def in_run_error_means(group: Group, start: int = IN_RUN_MEAN_FROM) -> list[dict[str, Any]]:
+    """
+    The in-run k-step error averaged over a run: per seed the mean of the evaluations the run logged at
+    ``timesteps >= start``, then mean ± std over the seeds.
+
+    :return: one entry per (algo, key) with ``mean``, ``std``, ``n_seeds``, ``per_seed`` (seed -> mean) and
+        ``n_evaluations`` (per seed, in seed order); algos without a logged series are left out
+    :raises ValueError: ``start`` < 0
+    """
+    if start < 0:
+        raise ValueError(f"start must be >= 0 env steps, got {start}")
+    out = []
+    for algo, runs in group.runs.items():
+        series = [
+            [entry for entry in row.get("timing", {}).get("kstep_errors") or [] if entry["timesteps"] >= start] for row in runs
+        ]
+        for key in _error_keys(series):
+            per_seed = {row["seed"]: [e[key] for e in run if key in e] for row, run in zip(runs, series, strict=True)}
+            per_seed = {seed: float(np.mean(values)) for seed, values in per_seed.items() if values}
+            counts = [sum(key in e for e in run) for run in series]
+            values = list(per_seed.values())
+            out.append({
+                "algo": algo, "key": key, "from": start, "mean": float(np.mean(values)), "std": float(np.std(values)),
+                "n_seeds": len(values), "per_seed": per_seed, "n_evaluations": [n for n in counts if n],
+            })  # fmt: skip
+    return out
+
+
+def host_ratios(
+    means: Sequence[dict[str, Any]], ms_per_env_step: dict[str, float], pairs: Sequence[tuple[str, str]] = HOST_PAIRS
+) -> list[dict[str, Any]]:
+    """
+    Bridge / naive in each host the group has both of: the ratio of the seed means of each in-run error key (from
+    :func:`in_run_error_means`) and of the wall clock per env step.
+    """
+    cells = {(m["algo"], m["key"]): m for m in means}
+    out = []
+    for bridge, naive in pairs:
+        keys = [key for (algo, key) in cells if algo == bridge and (naive, key) in cells]
+        if not keys:
+            continue
+        out.append({
+            "bridge": bridge, "naive": naive,
+            "error_ratio": {key: cells[(bridge, key)]["mean"] / cells[(naive, key)]["mean"] for key in keys},
+            "ms_per_env_step_ratio": ms_per_env_step[bridge] / ms_per_env_step[naive],
+        })  # fmt: skip
     return out

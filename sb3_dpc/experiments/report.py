@@ -5,7 +5,8 @@ Every table and figure of a sweep, from its rows alone (``<sweep>/rows/*.json`` 
 
 Training rows: ``report.md`` (per task: IQM of the final deployed return with stratified-bootstrap 95 % CIs, the
 probability of improvement of sac-dpc over sac-mbpo and over sac-mbpo-oracle, wall clock per env step, and the
-cells left out with why), ``report.json`` (the same numbers), ``learning_curves.png`` (IQM with 95 % CI bands) and
+cells left out with why, the world model's error inside the runs at the Table 3 steps and averaged over each run
+with bridge / naive per host), ``report.json`` (the same numbers), ``learning_curves.png`` (IQM with 95 % CI bands) and
 ``performance_profiles.png``. Model-error rows: ``model_error.md`` (the tables of ``python -m sb3_dpc.model_error``).
 """
 
@@ -22,10 +23,13 @@ from rliable import plot_utils
 from sb3_dpc.cli import OneLineArgumentParser, positive_int
 from sb3_dpc.experiments.aggregate import (
     DEFAULT_PAIRS,
+    IN_RUN_MEAN_FROM,
     Group,
     final_scores,
     group_rows,
+    host_ratios,
     improvement_probabilities,
+    in_run_error_means,
     in_run_model_errors,
     iqm_estimates,
     learning_curves,
@@ -52,8 +56,12 @@ def _timing(runs: list[dict[str, Any]]) -> dict[str, float]:
     }
 
 
-def summarise(groups: list[Group], reps: int, seed: int) -> list[dict[str, Any]]:
-    """Per group: IQM ± CI and timing per algo, and the probabilities of improvement (JSON-able)."""
+def summarise(groups: list[Group], reps: int, seed: int, in_run_from: int = IN_RUN_MEAN_FROM) -> list[dict[str, Any]]:
+    """
+    Per group: IQM ± CI and timing per algo, the probabilities of improvement, and the in-run model errors (at the
+    table's steps, and averaged over each run from ``in_run_from`` env steps with the bridge / naive ratios per host),
+    JSON-able.
+    """
     out = []
     for group in groups:
         scores = final_scores(group)
@@ -75,9 +83,11 @@ def summarise(groups: list[Group], reps: int, seed: int) -> list[dict[str, Any]]
             {"x": x, "y": y, "probability": p, "ci": [low, high]}
             for (x, y), (p, low, high) in improvement_probabilities(scores, DEFAULT_PAIRS, reps, seed).items()
         ]
+        means = in_run_error_means(group, in_run_from)
         out.append({
             "env": group.env, "variant": group.variant, "algos": algos, "probability_of_improvement": improvement,
-            "in_run_model_error": in_run_model_errors(group),
+            "in_run_model_error": in_run_model_errors(group), "in_run_model_error_means": means,
+            "host_ratios": host_ratios(means, {a["algo"]: a["ms_per_env_step"] for a in algos}),
         })  # fmt: skip
     return out
 
@@ -109,6 +119,8 @@ def markdown(summary: list[dict[str, Any]], left_out: list[dict[str, Any]], comm
                 )
         if entry["in_run_model_error"]:
             lines += _in_run_table(entry["in_run_model_error"])
+        if entry["in_run_model_error_means"]:
+            lines += _in_run_means_table(entry["in_run_model_error_means"], entry["host_ratios"])
         lines.append("")
     if left_out:
         lines += ["Cells left out of the aggregates:", ""]
@@ -138,6 +150,43 @@ def _in_run_table(errors: list[dict[str, Any]]) -> list[str]:
                 for step in steps
             ]
             lines.append(f"| {algo} | {key} | " + " | ".join(row) + " |")
+    return lines
+
+
+def _in_run_means_table(means: list[dict[str, Any]], ratios: list[dict[str, Any]]) -> list[str]:
+    """The in-run errors averaged over each run, per algo; then bridge / naive per host."""
+    keys = list(dict.fromkeys(m["key"] for m in means))
+    cells = {(m["algo"], m["key"]): m for m in means}
+    start = means[0]["from"]
+    lines = [
+        "",
+        f"The same errors averaged over each run from {start} env steps to its end (per seed the mean of its logged "
+        "evaluations, then mean ± std over seeds (seeds); the per-seed means in brackets):",
+        "",
+        "| algo | " + " | ".join(f"`{key}`" for key in keys) + " |",
+        "|---|" + "---|" * len(keys),
+    ]
+    for algo in dict.fromkeys(m["algo"] for m in means):
+        row = []
+        for key in keys:
+            if (c := cells.get((algo, key))) is None:
+                row.append("–")
+                continue
+            seeds = " / ".join(f"{value:.3g}" for value in c["per_seed"].values())
+            row.append(f"{c['mean']:.4g} ± {c['std']:.2g} ({c['n_seeds']}) [{seeds}]")
+        lines.append(f"| {algo} | " + " | ".join(row) + " |")
+    if ratios:
+        ratio_keys = list(dict.fromkeys(key for r in ratios for key in r["error_ratio"]))
+        lines += [
+            "",
+            "Bridge / naive in each host (ratio of the seed means above; wall clock per env step from the first table):",
+            "",
+            "| bridge | naive | " + " | ".join(f"`{key}`" for key in ratio_keys) + " | ms per env step |",
+            "|---|---|" + "---|" * (len(ratio_keys) + 1),
+        ]
+        for r in ratios:
+            cols = [f"{r['error_ratio'][key]:.2f}" if key in r["error_ratio"] else "–" for key in ratio_keys]
+            lines.append(f"| {r['bridge']} | {r['naive']} | " + " | ".join(cols) + f" | {r['ms_per_env_step_ratio']:.2f} |")
     return lines
 
 
@@ -237,6 +286,7 @@ def write_report(
     seed: int = 0,
     command: str = "",
     replace_from: list[str | Path] | None = None,
+    in_run_from: int = IN_RUN_MEAN_FROM,
 ) -> list[Path]:
     """
     Regenerate the sweep's tables and figures from its rows; returns the files written.
@@ -250,6 +300,8 @@ def write_report(
         in order (e.g. one model re-measured after a change to it); their commands are listed in ``model_error.md``
     :raises ValueError: not a sweep folder, or no rows
     """
+    if in_run_from < 0:
+        raise ValueError(f"--in-run-from must be >= 0 env steps, got {in_run_from}")
     sweep = Path(sweep)
     rows = _check_sweep(sweep)
     out = Path(out) if out is not None else sweep / "report"
@@ -258,7 +310,7 @@ def write_report(
     written = []
     groups, left_out = group_rows(rows)
     if groups or left_out:
-        summary = summarise(groups, reps, seed)
+        summary = summarise(groups, reps, seed, in_run_from)
         payload: dict[str, Any] = {"sweep": commands[0], "report": command, "reps": reps, "groups": summary}
         payload["left_out"] = [{"cell": row["cell"], "why": row["left_out"]} for row in left_out]
         if groups:
@@ -327,10 +379,17 @@ def main(argv: list[str] | None = None) -> int:
         metavar="SWEEP",
         help="a model-error sweep whose rows replace the sweep's rows of the same (task, confounding, model); repeatable",
     )
+    parser.add_argument(
+        "--in-run-from",
+        type=int,
+        default=IN_RUN_MEAN_FROM,
+        metavar="STEP",
+        help=f"first env step of the in-run model error averaged over each run (default {IN_RUN_MEAN_FROM})",
+    )
     args = parser.parse_args(argv)
     command = "python -m sb3_dpc.report " + shlex.join(sys.argv[1:] if argv is None else argv)
     try:
-        written = write_report(args.sweep, args.out, args.reps, args.seed, command, args.replace_from)
+        written = write_report(args.sweep, args.out, args.reps, args.seed, command, args.replace_from, args.in_run_from)
     except ValueError as error:
         parser.error(str(error))
     for path in written:
