@@ -50,7 +50,8 @@ def write_reports(out: Path, command: str) -> None:
         mean = np.array([np.mean(by_step[s]) for s in steps])
         std = np.array([np.std(by_step[s]) for s in steps])
         lines += [f"{task},{algo},{s},{m:.3f},{d:.3f},{len(by_step[s])}" for s, m, d in zip(steps, mean, std, strict=True)]
-        ax.plot(steps, mean, label=f"{algo} (n={len(by_step[steps[-1]])})")
+        name = algo if len({task for task, _ in curves}) == 1 else f"{task} {algo}"  # tasks on one plot: named
+        ax.plot(steps, mean, label=f"{name} (n={len(by_step[steps[-1]])})")
         ax.fill_between(steps, mean - std, mean + std, alpha=0.15)
     ax.set_xlabel("env steps")
     ax.set_ylabel("deployed return (kappa = 0)")
@@ -110,6 +111,10 @@ def main() -> int:
         env_kwargs = parse_key_values(args.env_kwargs, "--env-kwargs")
         overrides = parse_key_values(args.params, "-params")
         # Model-based keys (world_model_kwargs, rollout_*, ...) only go to the algorithms that take them.
+        unused = sorted(key for key in overrides if not any(key in allowed_keys(algo) for algo in args.algos))
+        if unused:
+            allowed = sorted(set().union(*(allowed_keys(algo) for algo in args.algos)))
+            parser.error(f"-params {unused}: no algorithm of --algos takes them; allowed: {allowed}")
         algo_params = {algo: {k: v for k, v in overrides.items() if k in allowed_keys(algo)} for algo in args.algos}
         # seed-major: a share of the grid (--max-cells) has every algorithm at the same seeds
         cells = [

@@ -152,6 +152,11 @@ class SACDPC(SAC):
             self.rollout_strategy_name, self.rollout_kwargs, rollout_schedule=self.rollout_schedule, task=self.env_task
         )
         self.world_model = self._make_world_model(self.world_model_name, self.world_model_kwargs)
+        if self.world_model.n_elites < self.rollout_strategy.min_elites:
+            raise ValueError(
+                f"{self.rollout_strategy_name} rollouts need a world model with n_elites >= "
+                f"{self.rollout_strategy.min_elites}, got {self.world_model.n_elites}"
+            )
         if self.reference_world_model_name is not None:
             kwargs = (
                 self.world_model_kwargs if self.reference_world_model_kwargs is None else self.reference_world_model_kwargs

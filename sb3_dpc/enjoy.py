@@ -85,14 +85,14 @@ def _zoo_model_path(
     return open_run(log_path)[0], Path(model_path)
 
 
-def _render_mode(env_id: str, args: argparse.Namespace) -> str | None:
-    if args.video is None and not args.render:
-        return None
-    mode = "rgb_array" if args.video is not None else "human"
+def _render_modes(env_id: str, args: argparse.Namespace) -> tuple[str | None, str | None]:
+    """The render modes of the video's env (``rgb_array``) and of the evaluation's (``human`` with --render)."""
+    video, evaluation = "rgb_array" if args.video is not None else None, "human" if args.render else None
     modes = gym.make(env_id).metadata.get("render_modes", [])
-    if mode not in modes:
-        raise ValueError(f"{env_id} cannot render {mode!r} (its render modes: {modes})")
-    return mode
+    for mode in (video, evaluation):
+        if mode is not None and mode not in modes:
+            raise ValueError(f"{env_id} cannot render {mode!r} (its render modes: {modes})")
+    return video, evaluation
 
 
 def _video_env(env: VecEnv, run: RunFolder, args: argparse.Namespace) -> VecEnv:
@@ -131,12 +131,12 @@ def main(argv: list[str] | None = None) -> int:
         run, model_file = find_agent(args)
         algo = run.read_args()["algo"]
         agent = load_agent(model_file, algo, device=args.device)
-        render_mode = _render_mode(run.env_id, args)
-        env = deployment_env(run, 1, args.seed, render_mode="rgb_array" if args.video else render_mode)
+        video_mode, render_mode = _render_modes(run.env_id, args)
+        env = deployment_env(run, 1, args.seed, render_mode=video_mode or render_mode)
         if args.video is not None:
             _record(_video_env(env, run, args), agent, args)
             print(f"video of {args.video_length} steps written to {args.video}")
-            env = deployment_env(run, 1, args.seed, render_mode=render_mode if args.render else None)
+            env = deployment_env(run, 1, args.seed, render_mode=render_mode)
     except ValueError as error:
         parser.error(str(error))
     returns, lengths = evaluate_policy(

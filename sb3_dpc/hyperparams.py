@@ -68,6 +68,19 @@ def load_hyperparams(path: str | os.PathLike[str], env_id: str, algo: str) -> di
     return params
 
 
+def merge_params(config: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """
+    ``config`` updated by ``overrides``; where both give a mapping (``policy_kwargs``, ``world_model_kwargs``, ...),
+    the override's keys go on top of the config's instead of replacing the whole mapping, so
+    ``-params "world_model_kwargs:{ensemble_size: 5}"`` keeps the config's other world model settings.
+    """
+    merged = dict(config)
+    for key, value in overrides.items():
+        base = merged.get(key)
+        merged[key] = {**base, **value} if isinstance(base, dict) and isinstance(value, dict) else value
+    return merged
+
+
 def check_keys(params: dict[str, Any], algo: str, where: str) -> None:
     """
     Raise a ValueError naming the allowed keys if ``params`` has any other, or ``rollout_kwargs`` (a mapping) names
@@ -145,7 +158,9 @@ def check_values(params: dict[str, Any], algo: str, where: str) -> None:
         fail("eval_freq", "an integer >= 1 (env steps between evaluations) or -1 (no evaluation)")
     if "learning_starts" in params and not (_is_int(params["learning_starts"]) and params["learning_starts"] >= 0):
         fail("learning_starts", "an integer >= 0")
-    if "gradient_steps" in params and not (_is_int(params["gradient_steps"]) and params["gradient_steps"] != 0):
+    if "gradient_steps" in params and not (
+        _is_int(params["gradient_steps"]) and (params["gradient_steps"] >= 1 or params["gradient_steps"] == -1)
+    ):
         fail("gradient_steps", "an integer >= 1, or -1 (as many as env steps)")
     for key in ("gamma", "tau", "real_ratio"):
         if key in params and not (_is_number(params[key]) and 0.0 <= params[key] <= 1.0):
@@ -155,9 +170,15 @@ def check_values(params: dict[str, Any], algo: str, where: str) -> None:
     train_freq = params.get("train_freq")
     if "train_freq" in params and not (
         (_is_int(train_freq) and train_freq >= 1)
-        or (isinstance(train_freq, (list, tuple)) and len(train_freq) == 2 and _is_int(train_freq[0]))
+        or (
+            isinstance(train_freq, (list, tuple))
+            and len(train_freq) == 2
+            and _is_int(train_freq[0])
+            and train_freq[0] >= 1
+            and train_freq[1] in ("step", "episode")
+        )
     ):
-        fail("train_freq", "an integer >= 1 or [n, 'step' | 'episode']")
+        fail("train_freq", "an integer >= 1 or [n, 'step' | 'episode'] with n >= 1")
     if "policy" in params and not isinstance(params["policy"], str):
         fail("policy", "a policy name such as MlpPolicy")
     for key in _MAPPING_KEYS + ("rollout_kwargs",):

@@ -28,6 +28,7 @@ import torch as th
 from tqdm import tqdm
 
 import sb3_dpc  # noqa: F401  (registers the envs)
+from sb3_dpc.cli import int_at_least, positive_int
 from sb3_dpc.data import Policy, collect
 from sb3_dpc.envs.confounding import CONFOUNDING_STRUCTURES
 from sb3_dpc.envs.registration import resolve_env_id
@@ -298,9 +299,9 @@ def add_benchmark_arguments(parser: argparse.ArgumentParser) -> None:
     """The benchmark's grid and protocol flags (shared by ``python -m sb3_dpc.sweep model-error``)."""
     parser.add_argument("--task", nargs="+", default=["Hopper"], help="task names (Hopper, ..., Linear) or env ids")
     parser.add_argument("--confounding", nargs="+", default=["paper"], choices=CONFOUNDING_STRUCTURES)
-    parser.add_argument("--n-steps", nargs="+", type=int, default=[1000, 10000, 20000, 30000])
-    parser.add_argument("--horizons", nargs="+", type=int, default=[1, 5, 10, 15])
-    parser.add_argument("--seeds", type=int, default=3, help="number of seeds (0 .. N-1)")
+    parser.add_argument("--n-steps", nargs="+", type=positive_int, default=[1000, 10000, 20000, 30000])
+    parser.add_argument("--horizons", nargs="+", type=positive_int, default=[1, 5, 10, 15])
+    parser.add_argument("--seeds", type=positive_int, default=3, help="number of seeds (0 .. N-1)")
     parser.add_argument("--models", nargs="+", default=list(MODELS), choices=MODELS)
     parser.add_argument("--env-kwargs", nargs="*", default=[], help="env kwargs as key:value")
     parser.add_argument("--naive-kwargs", nargs="*", default=[], help="NaiveWorldModel kwargs as key:value (naive, oracle)")
@@ -309,13 +310,13 @@ def add_benchmark_arguments(parser: argparse.ArgumentParser) -> None:
         "--adjusted-kwargs", nargs="*", default=[], help="AdjustedWorldModel kwargs beyond --naive-kwargs, as key:value"
     )
     parser.add_argument("--model-kwargs", nargs="*", default=[], help="kwargs for every model, as key:value")
-    parser.add_argument("--n-starts", type=int, default=100, help="held-out start states")
-    parser.add_argument("--mc-samples", type=int, default=50, help="oracle Monte-Carlo copies per start (M)")
-    parser.add_argument("--episode-length", type=int, default=200, help="steps per collected episode")
-    parser.add_argument("--eval-steps", type=int, default=2000, help="held-out steps the start states come from")
+    parser.add_argument("--n-starts", type=positive_int, default=100, help="held-out start states")
+    parser.add_argument("--mc-samples", type=int_at_least(2), default=50, help="oracle Monte-Carlo copies per start (M)")
+    parser.add_argument("--episode-length", type=positive_int, default=200, help="steps per collected episode")
+    parser.add_argument("--eval-steps", type=positive_int, default=2000, help="held-out steps the start states come from")
     parser.add_argument("--protocol", default="monte_carlo", choices=PROTOCOLS, help="model rollout protocol")
-    parser.add_argument("--rollouts", type=int, default=32, help="sampled model rollouts per start (monte_carlo)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest here)")
+    parser.add_argument("--rollouts", type=positive_int, default=32, help="sampled model rollouts per start (monte_carlo)")
+    parser.add_argument("--threads", type=positive_int, default=1, help="torch threads (1 is fastest here)")
 
 
 def benchmark_kwargs(args: argparse.Namespace) -> dict[str, Any]:

@@ -48,7 +48,9 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("-tb", "--tensorboard-log", default=None, help="tensorboard root: runs in <root>/<env_id>/<ALGO>_<K>")
     parser.add_argument("-i", "--trained-agent", default=None, metavar="RUN_OR_ZIP", help="continue training this run")
     parser.add_argument("--eval-freq", type=int, default=None, help="env steps between evaluations (default 5000, -1: none)")
-    parser.add_argument("--eval-episodes", type=int, default=None, help="episodes per evaluation (default 5)")
+    parser.add_argument(
+        "--eval-episodes", type=int, default=None, help="episodes per evaluation (default: the config's; --eval-only: 10)"
+    )
     parser.add_argument("--n-eval-envs", type=int, default=1, help="deployment envs per evaluation")
     parser.add_argument("--save-freq", type=int, default=-1, help="env steps between checkpoints (-1: none)")
     parser.add_argument("--save-replay-buffer", action="store_true", help="save replay_buffer.pkl (for -i)")
@@ -90,9 +92,39 @@ def _print_result(folder: Any) -> None:
     print(f"run written to {folder}")
 
 
+# the flags each mode reads (``--threads`` and ``--help`` are read by every mode)
+EVAL_ONLY_FLAGS = {"eval_only", "eval_episodes", "seed", "device"}
+OPTIMIZE_FLAGS = {
+    "optimize", "env", "algo", "seed", "log_folder", "preset", "conf", "params", "env_kwargs", "n_timesteps",
+    "eval_episodes", "device", "verbose", "n_eval_envs", "vec_env", "n_trials", "n_jobs", "sampler", "pruner",
+    "n_startup_trials", "n_evaluations", "storage", "study_name",
+}  # fmt: skip
+
+
+def _check_mode_flags(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuse flags the chosen mode (--eval-only, -optimize or training) would ignore, naming them."""
+    if args.eval_only is not None:
+        mode, used = "--eval-only", EVAL_ONLY_FLAGS
+    elif args.optimize:
+        mode, used = "-optimize", OPTIMIZE_FLAGS
+    else:
+        optim = {action.dest for group in parser._action_groups if group.title.startswith("hyperparameter search")
+                 for action in group._group_actions}  # fmt: skip
+        mode, used = "training (without -optimize)", {action.dest for action in parser._actions} - optim
+    ignored = [
+        "/".join(action.option_strings)
+        for action in parser._actions
+        if action.dest not in used | {"help", "threads"} and getattr(args, action.dest) != action.default
+    ]
+    if ignored:
+        one = len(ignored) == 1
+        parser.error(f"{', '.join(ignored)} {'has' if one else 'have'} no effect in {mode}; drop {'it' if one else 'them'}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = make_parser()
     args = parser.parse_args(argv)
+    _check_mode_flags(parser, args)
     args.threads = available_cores() if args.threads is None else args.threads
     th.set_num_threads(args.threads)
     command = "python -m sb3_dpc.run " + shlex.join(sys.argv[1:] if argv is None else argv)

@@ -21,10 +21,13 @@ def parse_key_values(pairs: Sequence[str] | None, flag: str = "--kwargs") -> dic
     parsed: dict[str, Any] = {}
     for pair in pairs or []:
         key, sep, value = pair.partition(":")
-        if not sep or not key.strip():
+        key = key.strip()
+        if not sep or not key:
             raise ValueError(f"{flag} expects key:value pairs, got {pair!r}")
+        if key in parsed:
+            raise ValueError(f"{flag} gives {key!r} twice; give each key once")
         try:
-            parsed[key.strip()] = yaml.safe_load(value) if value.strip() else None
+            parsed[key] = yaml.safe_load(value) if value.strip() else None
         except yaml.YAMLError as error:
             raise ValueError(f"{flag}: cannot parse the value of {key!r} ({value!r}): {error}") from error
     return parsed
@@ -35,9 +38,18 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
     folder = os.path.dirname(os.fspath(path)) or "."
     os.makedirs(folder, exist_ok=True)
     with tempfile.NamedTemporaryFile("w", dir=folder, delete=False, suffix=".tmp") as handle:
-        handle.write(text)
-    os.chmod(handle.name, 0o644)  # tempfile creates 0600; results are meant to be read by others
-    os.replace(handle.name, path)
+        try:
+            handle.write(text)
+        except BaseException:
+            handle.close()
+            os.unlink(handle.name)
+            raise
+    try:
+        os.chmod(handle.name, 0o644)  # tempfile creates 0600; results are meant to be read by others
+        os.replace(handle.name, path)
+    except BaseException:
+        os.unlink(handle.name)
+        raise
 
 
 def atomic_write_json(path: str | os.PathLike[str], payload: Any) -> None:

@@ -118,11 +118,22 @@ def test_model_error_cli_writes_rows_and_table(tmp_path) -> None:
     assert all(r["protocol"] == "monte_carlo" and r["truth_floor"] > 0 and r["mse_standardised"] >= 0 for r in plain)
 
 
-def test_model_error_cli_rejects_bad_input() -> None:
-    with pytest.raises(SystemExit):
-        model_error.main(["--task", "Hoper", "--no-progress"])
-    with pytest.raises(SystemExit):
-        model_error.main(["--model-kwargs", "no_colon", "--no-progress"])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--task", "Hoper"], "Hoper"),
+        (["--model-kwargs", "no_colon"], "--model-kwargs expects key:value pairs"),
+        (["--seeds", "0"], "--seeds: must be an integer >= 1, got 0"),
+        (["--threads", "0"], "--threads: must be an integer >= 1, got 0"),
+        (["--mc-samples", "1"], "--mc-samples: must be an integer >= 2, got 1"),
+        (["--n-steps", "1000", "-5"], "--n-steps: must be an integer >= 1, got -5"),
+        (["--rollouts", "0"], "--rollouts: must be an integer >= 1, got 0"),
+    ],
+)
+def test_model_error_cli_rejects_bad_input(argv: list[str], message: str, capsys) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        model_error.main([*argv, "--no-progress"])
+    assert exit_info.value.code == 2 and message in capsys.readouterr().err
 
 
 def test_variants_are_bridges_with_their_own_kwargs_on_the_same_data() -> None:

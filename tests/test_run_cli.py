@@ -1,16 +1,19 @@
 import glob
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch as th
 import yaml
+from stable_baselines3 import SAC
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import sb3_dpc  # noqa: F401
 from sb3_dpc import enjoy, run
 from sb3_dpc.algos import ALGOS, SACDPC
+from sb3_dpc.zoo.experiment import resolve_run
 
 TINY = [
     "learning_starts:100",
@@ -30,6 +33,7 @@ TINY_MODEL_BASED = [
 ]
 BASE_ALGOS = ["sac", "sac-mbpo", "sac-dpc", "sac-mbpo-oracle"]
 LINEAR = "ConfoundedLinear-v0"
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def _argv(env: str, algo: str, tmp_path, n: int = 300, extra_params: tuple[str, ...] = ()) -> list[str]:
@@ -143,16 +147,59 @@ BAD_INPUT = [
     (["-optimize", "--sampler", "grid"], "invalid choice: 'grid' (choose from 'tpe', 'random')"),
     (["-optimize", "--n-trials", "0"], "--n-trials: must be an integer >= 1"),
     (["-optimize", "--storage", "nodb://x", "-n", "10"], "cannot open the optuna study (--storage 'nodb://x')"),
+    (["-params", "gradient_steps:5", "gradient_steps:10"], "-params gives 'gradient_steps' twice; give each key once"),
+    (["-params", "gradient_steps:-5"], "gradient_steps in -params must be an integer >= 1, or -1"),
+    (["-params", "train_freq:[4, bogus]"], "train_freq in -params must be an integer >= 1 or [n, 'step' | 'episode']"),
+    (["-params", "train_freq:[0, step]"], "with n >= 1, got [0, 'step']"),
+    (
+        ["--env-kwargs", "no_such_kwarg:1"],
+        "unknown env kwargs ['no_such_kwarg'] for ConfoundedLinear-v0; allowed: ['state_dim'",
+    ),
+    (["--env-kwargs", "action_confounding:high"], "action_confounding must be a finite number >= 0, got 'high'"),
+    (["--env-kwargs", "noise_std:high"], "noise_std must be a finite number >= 0, got 'high'"),
+    (["--env", "Hopper", "--env-kwargs", "no_such_kwarg:1"], "allowed: ['task', 'confounding', 'action_confounding'"),
+    (
+        ["--algo", "sac-m2ac", "-params", "world_model_kwargs:{n_elites: 1}"],
+        "m2ac rollouts need a world model with n_elites >= 2, got 1",
+    ),
+    (["--algo", "sac-dpc-macura", "-params", "world_model_kwargs:{n_elites: 1}"], "macura rollouts need"),
+    (["--n-trials", "3"], "--n-trials has no effect in training (without -optimize); drop it"),
+    (["-optimize", "--eval-freq", "500", "-tb", "tb"], "-tb/--tensorboard-log, --eval-freq have no effect in -optimize"),
+    (["--eval-only", "missing_run", "-n", "10"], "-n/--n-timesteps has no effect in --eval-only; drop it"),
+    (["--eval-only", "missing_run", "--env", "Hopper"], "--env has no effect in --eval-only"),
     (["--eval-only", "missing_run"], "does not exist"),
     (["--eval-only", "missing_run", "--eval-episodes", "0"], "the number of episodes must be >= 1, got 0"),
 ]
 
 
+def test_params_mapping_goes_on_top_of_the_configs_mapping() -> None:
+    preset = yaml.safe_load((ROOT / "zoo_configs" / "cpu" / "sac-dpc.yml").read_text())["default"]
+    params = {"world_model_kwargs": {"ensemble_size": 4}, "policy_kwargs": {"net_arch": [64, 64]}, "batch_size": 128}
+    _, _, resolved = resolve_run("Linear", "sac-dpc", "cpu", None, params, {}, None, None, None)
+    assert resolved["world_model_kwargs"] == {**preset["world_model_kwargs"], "ensemble_size": 4}
+    assert resolved["world_model_kwargs"]["refit_warm_steps"] == 50  # the preset's other keys stay
+    assert resolved["policy_kwargs"] == {"net_arch": [64, 64], "optimizer_kwargs": {"fused": True}}
+    assert resolved["batch_size"] == 128
+    # a value that is not a mapping on both sides replaces the config's
+    _, _, resolved = resolve_run("Linear", "sac-dpc", "cpu", None, {"rollout_schedule": [1, 2, 1, 1]}, {}, None, None, None)
+    assert resolved["rollout_schedule"] == [1, 2, 1, 1]
+
+
+def test_train_freq_with_a_unit_from_yaml_reaches_sb3(tmp_path) -> None:
+    argv = ["--env", "Linear", "--algo", "sac", "-n", "200", "-params", *TINY, "train_freq:[2, episode]", "--eval-freq", "-1",
+            "-f", str(tmp_path / "logs"), "--verbose", "0", "--no-progress", "--threads", "1"]  # fmt: skip
+    assert run.main(argv) == 0
+    agent = SAC.load(tmp_path / "logs" / "sac" / f"{LINEAR}_1" / f"{LINEAR}.zip")
+    assert agent.train_freq.frequency == 2 and agent.train_freq.unit.value == "episode"
+
+
 @pytest.mark.parametrize("argv, message", BAD_INPUT, ids=[" ".join(argv) for argv, _ in BAD_INPUT])
 def test_bad_input_is_one_line_with_status_2_and_no_run_folder(argv: list[str], message: str, tmp_path, capsys) -> None:
+    extra = [] if "--env" in argv or "--eval-only" in argv else ["--env", "Linear"]
+    extra += [] if "--eval-only" in argv else ["-f", str(tmp_path / "logs")]  # flags a mode does not read are refused
+    extra += [] if "--eval-only" in argv or "-optimize" in argv else ["--no-progress"]
     with pytest.raises(SystemExit) as exit_info:
-        run.main([*argv, "--env", "Linear", "-f", str(tmp_path / "logs"), "--no-progress"] if "--env" not in argv else
-                 [*argv, "-f", str(tmp_path / "logs"), "--no-progress"])  # fmt: skip
+        run.main([*argv, *extra])
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and err.startswith("sb3_dpc.run: error: ")

@@ -358,10 +358,12 @@ def test_normalize_world_model_raw_and_policy_normalised() -> None:
         distance = np.abs(unnormalised[:, None, :] - raw[None, :, :]).max(axis=2).min(axis=1)
         assert distance.max() < 1e-4  # the policy saw the normalised version of real raw start states
     model_buffer = buffer.model_buffer
-    stored = model_buffer.observations[: model_buffer.size(), 0]
+    stored = model_buffer.observations[: model_buffer.size()].reshape(-1, raw.shape[1])  # every row of every env column
     assert np.abs(stored[:, None, :] - raw[None, :, :]).max(axis=2).min(axis=1).max() < 1e-6  # stored raw
-    batch = model_buffer.sample(16, env)
-    assert np.abs(batch.observations.numpy()).max() <= env.clip_obs  # normalised when SAC samples
+    batch = model_buffer.sample(16, env).observations.numpy()
+    normalised = env.normalize_obs(stored)
+    assert np.abs(batch[:, None, :] - normalised[None, :, :]).max(axis=2).min(axis=1).max() < 1e-5  # normalised rows
+    assert np.abs(batch[:, None, :] - stored[None, :, :]).max(axis=2).min(axis=1).min() > 1e-2  # not the raw ones
 
 
 @pytest.mark.parametrize("with_buffer", [True, False])

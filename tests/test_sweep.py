@@ -6,6 +6,7 @@ import pytest
 import ray
 import yaml
 from agents import tiny_sac
+from stable_baselines3 import SAC
 from terminal import run_in_terminal
 
 from sb3_dpc.experiments import aggregate
@@ -70,7 +71,10 @@ def test_two_cell_sweep_on_embedded_ray_writes_rows_and_folders_and_resumes(loca
         assert row["timesteps"] == [150, 300] == list(evaluations["timesteps"])
         assert row["final_deployed_return"] == pytest.approx(float(evaluations["results"][-1].mean()))
         config = yaml.safe_load((run / LINEAR / "config.yml").read_text())
-        assert config["gradient_steps"] == 1 and config["policy_kwargs"] == {"net_arch": [16, 16]}
+        assert config["gradient_steps"] == 1 and config["policy_kwargs"] == {
+            "net_arch": [16, 16],
+            "optimizer_kwargs": {"fused": True},
+        }
     dpc_config = yaml.safe_load((tmp_path / rows[1]["run"] / LINEAR / "config.yml").read_text())
     assert dpc_config["world_model_kwargs"]["ensemble_size"] == 2  # the per-algo params reach sac-dpc only
     markers = {row["cell"]: (tmp_path / "cells" / row["cell"] / COMPLETE_FILE).stat().st_mtime_ns for row in rows}
@@ -91,11 +95,14 @@ def test_failed_cell_is_reported_and_the_other_completes(local_ray, tmp_path) ->
     done, failed = rows
     assert done["status"] == "done" and (tmp_path / "cells" / done["cell"] / COMPLETE_FILE).exists()
     assert failed["status"] == "failed" and failed["attempt"] == 2  # re-run once by retries=1
-    assert failed["error"].startswith("TypeError") and "no_such_kwarg" in failed["error"]
+    assert (
+        failed["error"].startswith("RuntimeError: python -m sb3_dpc.run exited with status 2")
+        and "no_such_kwarg" in failed["error"]
+    )
     assert not (tmp_path / "cells" / failed["cell"] / COMPLETE_FILE).exists()
     assert "no_such_kwarg" in (tmp_path / "cells" / failed["cell"] / "cell.log").read_text()  # the traceback
     log = (tmp_path / "sweep.log").read_text()
-    assert "retrying" in log and f"FAILED {failed['cell']}: TypeError" in log
+    assert "retrying" in log and f"FAILED {failed['cell']}: RuntimeError" in log
     # a re-run skips the finished cell and tries the failed one again
     rows = run_sweep(good + bad, tmp_path, progress=False)
     assert rows[1]["status"] == "failed" and (tmp_path / "sweep.log").read_text().count(f"skip {done['cell']}") == 1
@@ -135,7 +142,10 @@ def test_sweep_cli_refuses_bad_input_in_one_line(tmp_path, capsys) -> None:
         (["train", "--env", "Linear", "-params", "no_such_key:1"], "no_such_key"),
         (["train", "--env", "Linear", "--vary", "gradient_steps:5"], "--vary expects key:[v1, v2, ...]"),
         (["train", "--env", "Linear", "--seeds", "0", "0"], "seeds must be distinct"),
-        (["model-error", "--task", "Linear", "--seeds", "0"], "--seeds must be >= 1"),
+        (["train", "--env", "Linear", "--env-kwargs", "no_such_kwarg:1"], "unknown env kwargs ['no_such_kwarg']"),
+        (["train", "--env", "Linear", "--vary-env-kwargs", "noise_std:[0.1, high]"], "noise_std"),
+        (["model-error", "--task", "Linear", "--seeds", "0"], "--seeds: must be an integer >= 1, got 0"),
+        (["model-error", "--task", "Linear", "--threads", "0"], "--threads: must be an integer >= 1, got 0"),
     ):
         with pytest.raises(SystemExit) as exit_:
             sweep_main([*argv, "--out", str(tmp_path / "out")])
@@ -228,6 +238,29 @@ def test_report_replaces_a_models_rows_from_a_later_sweep(tmp_path) -> None:
     _model_error_sweep(tmp_path / "noisy", "sweep dpc noisy", {"dpc": 0.5}, env_kwargs={"proxy_noise": 1.0})
     with pytest.raises(ValueError, match="with another benchmark"):
         write_report(tmp_path / "all", reps=100, replace_from=[tmp_path / "noisy"])
+
+
+def test_bootstraps_are_seeded_and_profiles_are_the_fractions_above_tau() -> None:
+    scores = {"a": np.array([[1.0], [2.0], [3.0], [4.0]]), "b": np.array([[2.0], [2.0], [5.0], [6.0]])}
+    taus, profiles, cis = aggregate.performance_profiles(scores, n_taus=6, reps=200, seed=3)
+    assert taus == pytest.approx([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+    assert profiles["a"] == pytest.approx([0.75, 0.5, 0.25, 0.0, 0.0, 0.0])  # runs with return > tau
+    assert profiles["b"] == pytest.approx([1.0, 0.5, 0.5, 0.5, 0.25, 0.0])
+    # the bootstraps are seeded (rliable draws from numpy's global generator, whatever random_state it is given)
+    rng = np.random.default_rng(0)
+    scores = {"a": rng.normal(size=(7, 1)), "b": rng.normal(1.0, size=(6, 1))}
+    cis = aggregate.performance_profiles(scores, reps=200, seed=3)[2]
+    again = aggregate.performance_profiles(scores, reps=200, seed=3)[2]
+    other = aggregate.performance_profiles(scores, reps=200, seed=4)[2]
+    assert all(np.array_equal(cis[algo], again[algo]) for algo in scores)
+    assert not all(np.array_equal(cis[algo], other[algo]) for algo in scores)
+    iqm = aggregate.iqm_estimates(scores, 200, 3)
+    assert aggregate.iqm_estimates(scores, 200, 3) == iqm != aggregate.iqm_estimates(scores, 200, 4)
+    pairs = aggregate.improvement_probabilities(scores, [("b", "a")], 200, 3)
+    assert aggregate.improvement_probabilities(scores, [("b", "a")], 200, 3) == pairs
+    state = np.random.get_state()[1].copy()
+    aggregate.iqm_estimates(scores, 200, 3)
+    assert np.array_equal(np.random.get_state()[1], state)  # numpy's global generator is left as it was
 
 
 def test_rliable_aggregation_of_synthetic_rows_gives_the_known_iqm(tmp_path) -> None:
@@ -350,9 +383,13 @@ def test_interrupted_cell_restarts_from_a_clean_folder(tmp_path) -> None:
     assert (partial / f"{LINEAR}.zip").exists() and (folder / COMPLETE_FILE).exists()
 
 
-def test_sweep_cli_exit_status_1_when_a_cell_failed(tmp_path, capsys) -> None:
-    argv = ["train", "--env", "Linear", "--algo", "sac", "-n", "200", "--preset", "cpu", "--env-kwargs", "no_such_kwarg:1",
+def test_sweep_cli_exit_status_1_when_a_cell_failed(tmp_path, capsys, monkeypatch) -> None:
+    def fail(*args, **kwargs):
+        raise FloatingPointError("the run diverged")
+
+    monkeypatch.setattr(SAC, "learn", fail)  # a fault inside the run, after its input was accepted
+    argv = ["train", "--env", "Linear", "--algo", "sac", "-n", "200", "--preset", "cpu",
             "--workers", "1", "--no-progress", "--out", str(tmp_path)]  # fmt: skip
     assert sweep_main(argv) == 1
     out = capsys.readouterr().out
-    assert out.startswith("0 of 1 cells done") and f"failed: {LINEAR}-sac-seed0: TypeError" in out
+    assert out.startswith("0 of 1 cells done") and f"failed: {LINEAR}-sac-seed0: FloatingPointError: the run diverged" in out

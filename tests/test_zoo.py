@@ -1,5 +1,6 @@
 """The RL Zoo side: continuing runs, rl_zoo3's loaders and plots on our runs, enjoy, -optimize, the zoo's config keys."""
 
+import argparse
 import json
 import shutil
 import subprocess
@@ -148,6 +149,18 @@ def test_enjoy_reports_episodes_and_the_deployed_return(dpc_run, capsys) -> None
             enjoy.main(argv)
         err = capsys.readouterr().err
         assert exit_info.value.code == 2 and message in err and len(err.splitlines()) == 1
+
+
+def test_enjoy_render_modes_of_the_video_and_the_evaluation() -> None:
+    def modes(env_id: str, video: str | None, render: bool):
+        return enjoy._render_modes(env_id, argparse.Namespace(video=video, render=render))
+
+    assert modes("ConfoundedHopper-v0", "videos", True) == ("rgb_array", "human")  # the window after the video
+    assert modes("ConfoundedHopper-v0", "videos", False) == ("rgb_array", None)
+    assert modes("ConfoundedHopper-v0", None, True) == (None, "human")
+    assert modes("ConfoundedLinear-v0", None, False) == (None, None)
+    with pytest.raises(ValueError, match="cannot render 'human'"):
+        modes("ConfoundedLinear-v0", None, True)
 
 
 @pytest.mark.slow

@@ -140,7 +140,11 @@ class ConfoundedMujocoEnv(gym.Env):
         allowed |= {"camera_id", "camera_name", "default_camera_config", "width", "height", "max_geom", "visual_options"}
         unknown = sorted(set(self._base_kwargs) - allowed)
         if unknown:
-            raise ValueError(f"unknown keyword argument(s) {unknown} for {env_id}; allowed: {sorted(allowed)}")
+            own = [name for name in inspect.signature(type(self).__init__).parameters if name not in ("self", "base_kwargs")]
+            raise ValueError(
+                f"unknown keyword argument(s) {unknown} for Confounded{self.task}; allowed: {own} and {env_id}'s "
+                f"{sorted(allowed)}"
+            )
         return env_cls(render_mode=render_mode, **self._base_kwargs)
 
     # --- the data-generating process ------------------------------------------------------------------------

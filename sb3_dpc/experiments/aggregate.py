@@ -34,11 +34,21 @@ DEFAULT_PAIRS: tuple[tuple[str, str], ...] = (("sac-dpc", "sac-mbpo"), ("sac-dpc
 
 
 @contextlib.contextmanager
-def _arch_random_state() -> Iterator[None]:
-    """arch's bootstrap (under rliable) warns that its ``random_state`` argument will go; it still takes it."""
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
-        yield
+def _seeded_bootstrap(seed: int) -> Iterator[np.random.RandomState]:
+    """
+    A reproducible rliable bootstrap: yields the ``random_state`` to pass, and seeds numpy's global generator for the
+    block, because rliable's bootstraps draw their resampled indices with ``np.random.choice`` (the global
+    generator), not from ``random_state``; the global state is restored on exit. Also quiets arch's warning that its
+    ``random_state`` argument will go (it still takes it).
+    """
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
+            yield np.random.RandomState(seed)
+    finally:
+        np.random.set_state(state)
 
 
 class Group(NamedTuple):
@@ -83,9 +93,9 @@ def final_scores(group: Group) -> dict[str, np.ndarray]:
 
 def iqm_estimates(scores: dict[str, np.ndarray], reps: int = 2000, seed: int = 0) -> dict[str, tuple[float, float, float]]:
     """``algo -> (IQM, CI low, CI high)``: the interquartile mean with its stratified-bootstrap 95 % CI."""
-    with _arch_random_state():
+    with _seeded_bootstrap(seed) as random_state:
         point, interval = rly.get_interval_estimates(
-            scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps, random_state=np.random.RandomState(seed)
+            scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps, random_state=random_state
         )
     return {algo: (float(point[algo][0]), float(interval[algo][0, 0]), float(interval[algo][1, 0])) for algo in scores}
 
@@ -100,12 +110,12 @@ def improvement_probabilities(
     present = [(x, y) for x, y in pairs if x in scores and y in scores]
     if not present:
         return {}
-    with _arch_random_state():
+    with _seeded_bootstrap(seed) as random_state:
         point, interval = rly.get_interval_estimates(
             {f"{x},{y}": [scores[x], scores[y]] for x, y in present},
             metrics.probability_of_improvement,
             reps=reps,
-            random_state=np.random.RandomState(seed),
+            random_state=random_state,
         )
     out = {}
     for x, y in present:
@@ -115,16 +125,18 @@ def improvement_probabilities(
 
 
 def performance_profiles(
-    scores: dict[str, np.ndarray], n_taus: int = 101, reps: int = 2000
+    scores: dict[str, np.ndarray], n_taus: int = 101, reps: int = 2000, seed: int = 0
 ) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, np.ndarray]]:
     """
     Score distributions: for each tau on a grid over the observed returns, the fraction of runs above tau, with
-    95 % CIs; returns ``(taus, profiles, profile_cis)``.
+    95 % CIs (stratified bootstrap seeded by ``seed``); returns ``(taus, profiles, profile_cis)``.
     """
     values = np.concatenate([matrix.ravel() for matrix in scores.values()])
     taus = np.linspace(values.min(), values.max(), n_taus)
-    with _arch_random_state():
-        profiles, cis = rly.create_performance_profile(scores, taus, reps=reps)
+    with _seeded_bootstrap(seed) as random_state:  # rliable's create_performance_profile, seeded (it takes no seed)
+        profiles, cis = rly.get_interval_estimates(
+            scores, lambda x: rly.score_distributions(x, taus), reps=reps, random_state=random_state
+        )
     return taus, profiles, cis
 
 
@@ -153,8 +165,8 @@ def learning_curves(group: Group, reps: int = 2000, seed: int = 0) -> Curves:
     def iqm_per_step(scores: np.ndarray) -> np.ndarray:
         return np.array([metrics.aggregate_iqm(scores[..., step]) for step in range(scores.shape[-1])])
 
-    with _arch_random_state():
-        point, interval = rly.get_interval_estimates(curves, iqm_per_step, reps=reps, random_state=np.random.RandomState(seed))
+    with _seeded_bootstrap(seed) as random_state:
+        point, interval = rly.get_interval_estimates(curves, iqm_per_step, reps=reps, random_state=random_state)
     return Curves(np.array(common), point, interval, dropped)
 
 

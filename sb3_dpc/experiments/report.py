@@ -208,12 +208,12 @@ def plot_learning_curves(groups: list[Group], reps: int, seed: int) -> tuple[Fig
     return fig, dropped
 
 
-def plot_performance_profiles(groups: list[Group], reps: int) -> Figure:
+def plot_performance_profiles(groups: list[Group], reps: int, seed: int = 0) -> Figure:
     """Score distributions (fraction of runs with a final deployed return above tau), one panel per group."""
     fig = Figure(figsize=(6 * len(groups), 4.5))
     axes = np.atleast_1d(fig.subplots(1, len(groups)))
     for ax, group in zip(axes, groups, strict=True):
-        taus, profiles, cis = performance_profiles(final_scores(group), reps=reps)
+        taus, profiles, cis = performance_profiles(final_scores(group), reps=reps, seed=seed)
         plot_utils.plot_performance_profiles(
             profiles, taus, performance_profile_cis=cis, ax=ax, xlabel=r"final deployed return ($\tau$)",
             ylabel=r"fraction of runs with return > $\tau$", labelsize="medium", ticklabelsize="small",
@@ -317,7 +317,7 @@ def write_report(
             curves, dropped = plot_learning_curves(groups, reps, seed)
             payload["learning_curve_dropped_steps"] = dropped
             _save(curves, out / "learning_curves.png")
-            _save(plot_performance_profiles(groups, reps), out / "performance_profiles.png")
+            _save(plot_performance_profiles(groups, reps, seed), out / "performance_profiles.png")
             written += [out / "learning_curves.png", out / "performance_profiles.png"]
         atomic_write_json(out / "report.json", payload)
         atomic_write_text(out / "report.md", markdown(summary, left_out, commands, reps))

@@ -89,8 +89,6 @@ def grid_cells(args: argparse.Namespace) -> list[Cell]:
     for structure in args.confounding:
         if structure not in CONFOUNDING_STRUCTURES:
             raise ValueError(f"confounding must be one of {CONFOUNDING_STRUCTURES}, got {structure!r}")
-    if args.seeds < 1:
-        raise ValueError(f"--seeds must be >= 1 (seeds 0 .. N-1), got {args.seeds}")
     return model_error_cells(args.task, args.confounding, list(range(args.seeds)), benchmark_kwargs(args), args.threads)
 
 

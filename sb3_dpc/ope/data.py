@@ -43,12 +43,15 @@ survivors were last contacted before day 30.
 """
 
 import csv
+import io
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
+
+from sb3_dpc.utils import atomic_write_text
 
 #: a raw table: column name -> (n,) array of the file's strings (stripped)
 Table = dict[str, np.ndarray]
@@ -256,10 +259,11 @@ def write_rhc_csv(table: Mapping[str, np.ndarray], path: str | os.PathLike[str])
     :param path: destination file
     """
     names = list(table)
-    with Path(path).open("w", newline="") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(names)
-        writer.writerows(zip(*(np.asarray(table[name]).astype(str) for name in names), strict=True))
+    handle = io.StringIO(newline="")
+    writer = csv.writer(handle)
+    writer.writerow(names)
+    writer.writerows(zip(*(np.asarray(table[name]).astype(str) for name in names), strict=True))
+    atomic_write_text(path, handle.getvalue())
 
 
 def _encode_full(table: Mapping[str, np.ndarray], names: Sequence[str]) -> tuple[np.ndarray, tuple[str, ...]]:

@@ -63,6 +63,9 @@ class RolloutStrategy(ABC):
     start states are passed to every :meth:`rollout`.
     """
 
+    #: the fewest elites of the world model the strategy works with (its host checks this when the agent is built)
+    min_elites: int = 1
+
     @abstractmethod
     def max_stored_per_round(self, batch_size: int) -> int:
         """Upper bound on the transitions one round of ``batch_size`` rows stores (sizes the model buffer)."""
@@ -213,6 +216,8 @@ def check_number(
 
 class RowwiseRolloutStrategy(RolloutStrategy):
     """A strategy that decides per row (M2AC, MACURA): a round draws its start states, then :meth:`rollout_from`."""
+
+    min_elites = 2  # the rows' uncertainty is the elites' disagreement
 
     def rollout(
         self,

@@ -51,6 +51,8 @@ def build_agent(
     """
     spec = ALGOS[algo]
     agent_kwargs = {k: v for k, v in params.items() if k not in RUN_KEYS}
+    if isinstance(agent_kwargs.get("train_freq"), list):  # YAML's [n, unit]; SB3 takes a tuple (as the RL Zoo converts)
+        agent_kwargs["train_freq"] = tuple(agent_kwargs["train_freq"])
     common = {"seed": seed, "device": device, "tensorboard_log": tensorboard_log, "verbose": verbose}
     policy = params.get("policy", "MlpPolicy")
     try:

@@ -7,6 +7,7 @@ updates its statistics nor normalises rewards (EvalCallback copies the training 
 evaluation, as in the zoo).
 """
 
+import inspect
 import os
 from functools import partial
 from typing import Any
@@ -33,6 +34,22 @@ def check_confounded_env(env_id: str) -> None:
             f"env {env_id!r} is not a sb3_dpc confounded env (the runner needs the proxies, the applied action and the "
             f"kappa = 0 deployment env); allowed: a task name or one of {allowed}"
         )
+
+
+def check_env_kwargs(env_id: str, env_kwargs: dict[str, Any]) -> None:
+    """
+    Build the env once with ``env_kwargs`` and close it; raise a ValueError naming the allowed kwargs if the env
+    rejects them (an unknown name, or a value of the wrong type or range), so a run or a sweep stops before it starts.
+    """
+    try:
+        gym.make(env_id, **env_kwargs).close()
+    except TypeError as error:
+        entry_point = gym.spec(env_id).entry_point
+        env_class = gym.envs.registration.load_env_creator(entry_point) if isinstance(entry_point, str) else entry_point
+        names = [name for name in inspect.signature(env_class).parameters if name not in ("self", "kwargs")]
+        unknown = sorted(set(env_kwargs) - set(names))
+        what = f"unknown env kwargs {unknown}" if unknown else f"env kwargs {env_kwargs} rejected ({error})"
+        raise ValueError(f"{what} for {env_id}; allowed: {names}") from error
 
 
 def normalize_kwargs(normalize: bool | dict[str, Any] | None) -> dict[str, Any] | None:

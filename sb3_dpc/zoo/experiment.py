@@ -23,11 +23,11 @@ from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback,
 
 from sb3_dpc.algos import ALGOS, SACDPC
 from sb3_dpc.envs.registration import resolve_env_id
-from sb3_dpc.hyperparams import RUN_KEYS, check_keys, check_values, config_path, load_hyperparams
+from sb3_dpc.hyperparams import RUN_KEYS, check_keys, check_values, config_path, load_hyperparams, merge_params
 from sb3_dpc.utils import atomic_write_json, atomic_write_text
 from sb3_dpc.zoo.agents import build_agent, load_agent, load_replay_buffer
 from sb3_dpc.zoo.deployment import open_run
-from sb3_dpc.zoo.envs import check_confounded_env, make_envs, train_env_kwargs
+from sb3_dpc.zoo.envs import check_confounded_env, check_env_kwargs, make_envs, train_env_kwargs
 from sb3_dpc.zoo.layout import RunFolder, next_run_folder, tb_log_name
 from sb3_dpc.zoo.progress import progress_callback
 
@@ -108,7 +108,7 @@ def resolve_config(
         if fixed:
             raise ValueError(f"-params {fixed} cannot change a continued run (-i); allowed: {list(CONTINUE_KEYS)}")
         resolved, source = trained.read_config(), str(trained.config_file)
-    resolved.update(params)
+    resolved = merge_params(resolved, params)
     resolved["env_kwargs"] = {**(resolved.get("env_kwargs") or {}), **env_kwargs}
     return resolved, source
 
@@ -140,6 +140,7 @@ def resolve_run(
     for key, default in (("n_timesteps", 100_000), ("eval_freq", 5000), ("eval_episodes", 5), ("n_envs", 1)):
         resolved.setdefault(key, default)
     check_values(resolved, algo, source)
+    check_env_kwargs(env_id, train_env_kwargs(algo, resolved["env_kwargs"]))
     return env_id, algo, resolved
 
 
@@ -148,6 +149,17 @@ def _atomic_save(save: Callable[[str], None], path: Path) -> None:
     tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
     save(str(tmp))
     os.replace(tmp, path)
+
+
+class AtomicSaveVecNormalizeCallback(SaveVecNormalizeCallback):
+    """The zoo's callback on each new best model, writing ``vecnormalize.pkl`` atomically (a kill never truncates it)."""
+
+    def _on_step(self) -> bool:
+        vec_normalize = self.model.get_vec_normalize_env()
+        if self.n_calls % self.save_freq == 0 and vec_normalize is not None:
+            name = "vecnormalize.pkl" if self.name_prefix is None else f"{self.name_prefix}_{self.num_timesteps}_steps.pkl"
+            _atomic_save(vec_normalize.save, Path(self.save_path) / name)
+        return True
 
 
 def _callbacks(
@@ -166,7 +178,9 @@ def _callbacks(
             CheckpointCallback(max(save_freq // n_envs, 1), str(run.path), name_prefix="rl_model", verbose=verbose)
         )
     if resolved["eval_freq"] > 0:
-        on_best = SaveVecNormalizeCallback(save_freq=1, save_path=str(run.params_dir)) if resolved.get("normalize") else None
+        on_best = (
+            AtomicSaveVecNormalizeCallback(save_freq=1, save_path=str(run.params_dir)) if resolved.get("normalize") else None
+        )
         callbacks.append(
             EvalCallback(
                 eval_env,

@@ -20,7 +20,7 @@ from rl_zoo3.callbacks import TrialEvalCallback
 from rl_zoo3.hyperparams_opt import sample_sac_params
 
 from sb3_dpc.algos import ALGOS
-from sb3_dpc.hyperparams import check_values
+from sb3_dpc.hyperparams import check_values, merge_params
 from sb3_dpc.utils import atomic_write_text
 from sb3_dpc.zoo.agents import build_agent
 from sb3_dpc.zoo.envs import make_envs, train_env_kwargs
@@ -177,9 +177,7 @@ def optimize(
         action_dim = int(train_env.action_space.shape[0])
         sampled = sample_params(trial, algo, config, action_dim)
         trial.set_user_attr("hyperparams", sampled)
-        trial_config = {**config, **sampled}
-        if "policy_kwargs" in sampled:  # the sampled net_arch etc. on top of the config's (e.g. its fused Adam)
-            trial_config["policy_kwargs"] = {**(config.get("policy_kwargs") or {}), **sampled["policy_kwargs"]}
+        trial_config = merge_params(config, sampled)  # e.g. the sampled net_arch on top of the config's fused Adam
         check_values(trial_config, algo, f"trial {trial.number}")
         eval_env = make_envs(env_id, n_eval_envs, seed + 1000, config["env_kwargs"], deployment=True, vec_env=vec_env,
                              normalize=config.get("normalize"), frame_stack=config.get("frame_stack"))  # fmt: skip
@@ -205,7 +203,7 @@ def optimize(
     best = study.best_trial
     if verbose >= 1:
         print(f"trials: {len(study.trials)}, best: trial {best.number} with deployed return {best.value:.2f}")
-    name = f"report_{env_id}_{n_trials}-trials-{config['n_timesteps']}-{sampler}-{pruner}_{int(time.time())}.yml"
+    name = f"report_{env_id}_{n_trials}-trials-{config['n_timesteps']}-{sampler}-{pruner}_{int(time.time())}_{os.getpid()}.yml"
     report = Path(log_folder) / algo / name
     header = (
         f"# best of {len(study.trials)} trials of study {study.study_name!r}: trial {best.number}, deployed return "
