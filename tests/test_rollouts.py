@@ -10,7 +10,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from sb3_dpc.algos import ALGOS
 from sb3_dpc.buffers import ModelReplayBuffer
-from sb3_dpc.hyperparams import check_keys
+from sb3_dpc.hyperparams import check_keys, config_path, load_hyperparams
 from sb3_dpc.rollouts import (
     M2ACRollout,
     MACURARollout,
@@ -249,7 +249,8 @@ def test_new_hosts_train_save_and_reload(algo: str, tmp_path) -> None:
     expected |= {"model/reward_penalty"} if host == "m2ac" else {"model/uncertainty_threshold", "model/uncertainty_border"}
     assert expected <= tags
     agent, config = load_run(folder, device="cpu")
-    assert config["rollout_kwargs"] == HOST_KWARGS[host]
+    preset = load_hyperparams(config_path(algo, "cpu"), "ConfoundedLinear-v0", algo)["rollout_kwargs"]
+    assert config["rollout_kwargs"] == {**preset, **HOST_KWARGS[host]}  # -params' keys on top of the preset's
     assert agent.rollout_strategy_name == host and agent.env_task == "Linear"
     strategy = agent.rollout_strategy
     if host == "m2ac":

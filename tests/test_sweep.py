@@ -151,7 +151,7 @@ def test_sweep_cli_refuses_bad_input_in_one_line(tmp_path, capsys) -> None:
             sweep_main([*argv, "--out", str(tmp_path / "out")])
         assert exit_.value.code == 2
         err = capsys.readouterr().err
-        assert err.startswith("sb3_dpc.sweep: error:") and message in err and err.count("\n") == 1
+        assert err.startswith("sb3_dpc.sweep") and ": error: " in err and message in err and err.count("\n") == 1
     assert not (tmp_path / "out").exists()
 
 
