@@ -1,6 +1,7 @@
 """
 ``ProxyReplayBuffer``: SAC's real-data replay buffer, also storing the applied action, the proxies W and Z and
 the simulator state from ``infos``; its ``sample()`` mixes in the model buffer's synthetic rows (MBPO).
+``RetainedReplayBuffer``: SB3's ``ReplayBuffer`` as MBPO's model pool, whose size follows the rollout horizon.
 ``ModelReplayBuffer``: a model buffer taking any number of rows per ``add()`` (the M2AC and MACURA hosts).
 """
 
@@ -184,11 +185,56 @@ class ProxyReplayBuffer(ReplayBuffer):
         return self.extras["sim_state"][:n].reshape(n * self.n_envs, -1)
 
 
-class ModelReplayBuffer(ReplayBuffer):
+class RetainedReplayBuffer(ReplayBuffer):
+    """
+    SB3's ``ReplayBuffer`` as MBPO's model pool: batches come from the newest :attr:`retained` slots only. MBPO
+    reallocates its pool every epoch to ``model_retain_epochs`` x rollouts per epoch x the epoch's horizon, keeping
+    the newest rows when it shrinks and all it holds when it grows; :meth:`retain` does the same on a ring of
+    ``buffer_size`` slots (the largest pool), so a horizon that grows over the schedule does not leave older models'
+    rollouts in the pool. Without a :meth:`retain` call it is SB3's buffer (every slot written, up to ``buffer_size``).
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        self.retained = self.buffer_size
+        self.n_retained = 0  # slots batches come from: the newest ones written, at most ``retained``
+
+    def retain(self, slots: int) -> None:
+        """Serve only the newest ``slots`` slots from now on (rows older than the pool's size are dropped for good)."""
+        if not 1 <= slots <= self.buffer_size:
+            raise ValueError(f"retain() takes 1 to buffer_size ({self.buffer_size}) slots, got {slots}")
+        self.retained = int(slots)
+        self.n_retained = min(self.n_retained, self.retained)
+
+    def _written(self, slots: int) -> None:
+        self.n_retained = min(self.n_retained + slots, self.retained)
+
+    def add(self, *args: Any, **kwargs: Any) -> None:
+        super().add(*args, **kwargs)
+        self._written(1)
+
+    def reset(self) -> None:
+        super().reset()
+        self.n_retained = 0
+
+    def size(self) -> int:
+        return self.n_retained
+
+    def retained_slots(self) -> np.ndarray:
+        """The slots batches come from, oldest first."""
+        return (self.pos - self.n_retained + np.arange(self.n_retained)) % self.buffer_size
+
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        # uniform over the retained slots, from numpy's global generator as SB3's sample()
+        offsets = np.random.randint(0, self.n_retained, size=batch_size)
+        return self._get_samples((self.pos - 1 - offsets) % self.buffer_size, env=env)
+
+
+class ModelReplayBuffer(RetainedReplayBuffer):
     """
     A model buffer whose ``add()`` takes any number of rows: the uncertainty-aware hosts (M2AC, MACURA) store a
     varying share of each rollout step. Storage is SB3's with a single env column (``n_envs = 1``), a ring of
-    ``buffer_size`` rows; sampling is ``ReplayBuffer.sample``.
+    ``buffer_size`` rows served as a :class:`RetainedReplayBuffer` (one row per slot).
 
     :param buffer_size: rows kept (the oldest are overwritten)
     :param observation_space: the real env's observation space
@@ -234,3 +280,4 @@ class ModelReplayBuffer(ReplayBuffer):
             self.timeouts[rows, 0] = [info.get("TimeLimit.truncated", False) for info in infos[first:]]
         self.full = self.full or self.pos + kept >= self.buffer_size
         self.pos = (self.pos + kept) % self.buffer_size
+        self._written(kept)

@@ -23,7 +23,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_dpc.buffers import ProxyReplayBuffer
+from sb3_dpc.buffers import ProxyReplayBuffer, RetainedReplayBuffer
 from sb3_dpc.envs.termination import TerminationFn
 from sb3_dpc.evaluation import kstep_error, oracle_truth
 from sb3_dpc.rollouts.base import RolloutStrategy
@@ -79,7 +79,9 @@ class DPCDynamicsCallback(BaseCallback):
     :param rollout_schedule: ``[e0, e1, k0, k1]`` horizon schedule over epochs of ``epoch_length`` env steps, of
         the default MBPO strategy (unused when ``rollout_strategy`` is given)
     :param epoch_length: env steps per epoch (MBPO: 1000)
-    :param model_retain_epochs: epochs of rollouts the model buffer keeps (sized for the strategy's largest round)
+    :param model_retain_epochs: epochs of rollouts the model buffer keeps: a :class:`RetainedReplayBuffer` serves the
+        newest ``model_retain_epochs`` x rounds per epoch x the current epoch's round bound (MBPO's pool, which follows
+        the scheduled horizon); its storage is sized for the strategy's largest round
     :param learning_starts: first env step at which the model is fitted (default: the agent's ``learning_starts``)
     :param fit_kwargs: passed to ``world_model.fit`` (e.g. ``max_epochs``)
     :param termination_fn: vectorised termination of the task for the rollouts (default: the training env's
@@ -152,6 +154,7 @@ class DPCDynamicsCallback(BaseCallback):
         self.kstep_mc_samples = kstep_mc_samples
         self.rng = np.random.default_rng(seed)
         self.model_buffer: ReplayBuffer | None = None
+        self.rounds_per_epoch = 1
         self.n_fits = 0
         self.total_fit_seconds = 0.0
         self.total_rollout_seconds = 0.0
@@ -176,10 +179,10 @@ class DPCDynamicsCallback(BaseCallback):
                     "the training env has no `termination_fn` attribute: pass DPCDynamicsCallback(termination_fn=...), "
                     "e.g. sb3_dpc.envs.termination.never for a task whose episodes only end by time-out"
                 ) from error
-        rounds_per_epoch = max(self.epoch_length // self.model_train_freq, 1)
+        self.rounds_per_epoch = max(self.epoch_length // self.model_train_freq, 1)
         round_size = self.rollout_strategy.max_stored_per_round(self.rollout_batch_size)
         self.model_buffer = self.rollout_strategy.make_model_buffer(
-            self.model_retain_epochs * rounds_per_epoch * round_size,
+            self.model_retain_epochs * self.rounds_per_epoch * round_size,
             self.model.observation_space,
             self.model.action_space,
             self.model.device,
@@ -229,6 +232,11 @@ class DPCDynamicsCallback(BaseCallback):
         if self.reference_world_model is not None:
             self.reference_world_model.fit(real, **self.fit_kwargs)
         self.n_fits += 1
+        epoch = self.num_timesteps // self.epoch_length
+        if isinstance(self.model_buffer, RetainedReplayBuffer):  # MBPO's pool size for this epoch (a plain buffer: its ring)
+            rows = self.model_retain_epochs * self.rounds_per_epoch
+            rows *= self.rollout_strategy.stored_per_round(self.rollout_batch_size, epoch)
+            self.model_buffer.retain(min(max(rows // self.model_buffer.n_envs, 1), self.model_buffer.buffer_size))
         start = time.perf_counter()
         result = self.rollout_strategy.rollout(
             self.world_model,
@@ -237,7 +245,7 @@ class DPCDynamicsCallback(BaseCallback):
             self.model_buffer,
             self.termination_fn,
             self.rollout_batch_size,
-            self.num_timesteps // self.epoch_length,
+            epoch,
             self.rng,
         )
         stored = result.n_stored

@@ -92,6 +92,18 @@ def test_same_seed_same_trajectory(env_id: str, structure: str) -> None:
     assert not np.array_equal(a["proxy_w"], c["proxy_w"])
 
 
+def test_confounder_and_reset_noise_come_from_different_streams() -> None:
+    env = gym.make(env_id_for("Hopper")).unwrapped
+    env.reset(seed=5)
+    assert env.np_random_seed == 5 and env.base.np_random_seed not in (None, 5)  # U's stream is not the reset noise's
+    seeds = set()
+    for seed in range(3):
+        env.reset(seed=seed)
+        seeds.add(env.base.np_random_seed)
+    env.reset(seed=1)
+    assert len(seeds) == 3 and env.base.np_random_seed in seeds  # one derived seed per seed, the same every time
+
+
 @pytest.mark.parametrize("env_id", [env_id_for("HalfCheetah"), LINEAR_ENV_ID])
 def test_reflex_present_iff_kappa_positive(env_id: str) -> None:
     plain = rollout(gym.make(env_id, action_confounding=0.0), 400, seed=0)

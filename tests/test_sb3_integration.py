@@ -17,7 +17,7 @@ from torch.utils.flop_counter import FlopCounterMode
 import sb3_dpc  # noqa: F401
 import sb3_dpc.callbacks as callbacks_module
 from sb3_dpc.algos import SACDPC
-from sb3_dpc.buffers import ProxyReplayBuffer
+from sb3_dpc.buffers import ProxyReplayBuffer, RetainedReplayBuffer
 from sb3_dpc.callbacks import DPCDynamicsCallback
 from sb3_dpc.envs import LINEAR_ENV_ID
 from sb3_dpc.rollouts.mbpo import rollout_horizon
@@ -340,6 +340,58 @@ def _recording_policy(agent: SACDPC, vec_normalize) -> list:
     return calls
 
 
+def test_retained_buffer_is_a_fifo_pool_whose_size_can_change() -> None:
+    space = spaces.Box(-10, 10, (1,), np.float32)
+    buffer = RetainedReplayBuffer(10, space, space, device="cpu", n_envs=1)
+
+    def add(value: float) -> None:
+        row = np.full((1, 1), value, np.float32)
+        buffer.add(row, row, np.zeros((1, 1), np.float32), np.zeros(1), np.zeros(1), [{}])
+
+    for value in range(6):
+        add(value)
+    assert buffer.size() == 6  # no retain(): SB3's buffer
+    buffer.retain(4)
+    assert buffer.size() == 4 and sorted(buffer.observations[buffer.retained_slots(), 0, 0]) == [2, 3, 4, 5]
+    assert set(buffer.sample(200).observations.numpy().ravel()) == {2, 3, 4, 5}  # the newest 4 only
+    buffer.retain(8)  # a larger pool keeps what it holds (rows 0, 1 were dropped) and fills up
+    assert buffer.size() == 4
+    for value in range(6, 13):  # wraps around the ring of 10
+        add(value)
+    assert buffer.size() == 8 and sorted(buffer.observations[buffer.retained_slots(), 0, 0]) == list(range(5, 13))
+    assert set(buffer.sample(400).observations.numpy().ravel()) == set(range(5, 13))
+    with pytest.raises(ValueError, match="retain\\(\\) takes 1 to buffer_size \\(10\\) slots, got 11"):
+        buffer.retain(11)
+
+
+def test_mbpo_model_pool_follows_the_scheduled_horizon(monkeypatch) -> None:
+    """MBPO's pool is model_retain_epochs x rounds per epoch x the epoch's horizon rows, not sized for the largest."""
+    th.set_num_threads(1)
+    seen = []
+    original = DPCDynamicsCallback._on_rollout_end
+
+    def recording(self) -> None:
+        fits = self.n_fits
+        original(self)
+        if self.n_fits > fits:
+            seen.append((self.num_timesteps // self.epoch_length, self.model_buffer.size(), self.model_buffer.retained))
+
+    monkeypatch.setattr(DPCDynamicsCallback, "_on_rollout_end", recording)
+    kwargs = {**TINY_AGENT, "rollout_schedule": [1, 5, 1, 5], "model_train_freq": 50, "learning_starts": 100}
+    agent = SACDPC("MlpPolicy", make_vec_env(LINEAR_ENV_ID, n_envs=1, seed=0), world_model="naive", seed=0, device="cpu",
+                   **kwargs)  # fmt: skip
+    agent.learn(700)
+    assert agent.replay_buffer.model_buffer.buffer_size == 2 * 5  # storage: 2 rounds per epoch x the largest horizon
+    held = 0
+    for epoch, size, retained in seen:
+        horizon = rollout_horizon(epoch, kwargs["rollout_schedule"])
+        assert retained == 2 * horizon  # slots of 50 rows: 2 rounds of this epoch's horizon
+        held = min(min(held, retained) + horizon, retained)
+        assert size == held
+    assert [epoch for epoch, _, _ in seen][:2] == [1, 1] and seen[1][1] == 2  # epoch 1 (horizon 1): 2 slots, not 10
+    assert seen[-1][1] == 10  # the full pool at horizon 5
+
+
 def test_normalize_world_model_raw_and_policy_normalised() -> None:
     """Under VecNormalize the world model and the model buffer work in raw space and the policy sees normalised rows."""
     th.set_num_threads(1)
@@ -358,7 +410,7 @@ def test_normalize_world_model_raw_and_policy_normalised() -> None:
         distance = np.abs(unnormalised[:, None, :] - raw[None, :, :]).max(axis=2).min(axis=1)
         assert distance.max() < 1e-4  # the policy saw the normalised version of real raw start states
     model_buffer = buffer.model_buffer
-    stored = model_buffer.observations[: model_buffer.size()].reshape(-1, raw.shape[1])  # every row of every env column
+    stored = model_buffer.observations[model_buffer.retained_slots()].reshape(-1, raw.shape[1])  # every row served
     assert np.abs(stored[:, None, :] - raw[None, :, :]).max(axis=2).min(axis=1).max() < 1e-6  # stored raw
     batch = model_buffer.sample(16, env).observations.numpy()
     normalised = env.normalize_obs(stored)

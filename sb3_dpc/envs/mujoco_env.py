@@ -180,7 +180,9 @@ class ConfoundedMujocoEnv(gym.Env):
     # --- gymnasium API ----------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
-        obs, info = self.base.reset(seed=seed, options=options)
+        # the task's reset noise from its own stream: seeded alike, U's stream and the initial state's would share bits
+        base_seed = None if seed is None else int(np.random.SeedSequence([seed, 1]).generate_state(1)[0])
+        obs, info = self.base.reset(seed=base_seed, options=options)
         return obs, {**info, "sim_state": self.get_sim_state()}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:

@@ -70,6 +70,13 @@ class RolloutStrategy(ABC):
     def max_stored_per_round(self, batch_size: int) -> int:
         """Upper bound on the transitions one round of ``batch_size`` rows stores (sizes the model buffer)."""
 
+    def stored_per_round(self, batch_size: int, epoch: int) -> int:
+        """
+        Upper bound on the transitions one round at ``epoch`` stores: the model pool serves the newest
+        ``model_retain_epochs`` x rounds per epoch x this many (MBPO's pool size; default :meth:`max_stored_per_round`).
+        """
+        return self.max_stored_per_round(batch_size)
+
     def make_model_buffer(
         self,
         buffer_size: int,

@@ -8,6 +8,7 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.policies import BasePolicy
 
+from sb3_dpc.buffers import RetainedReplayBuffer
 from sb3_dpc.envs.termination import TerminationFn
 from sb3_dpc.rollouts.base import RolloutResult, RolloutStrategy
 from sb3_dpc.vec_env import ModelVecEnv
@@ -97,6 +98,9 @@ class MBPORollout(RolloutStrategy):
     def max_stored_per_round(self, batch_size: int) -> int:
         return max(self.rollout_schedule[2:]) * batch_size
 
+    def stored_per_round(self, batch_size: int, epoch: int) -> int:
+        return rollout_horizon(epoch, self.rollout_schedule) * batch_size  # MBPO's pool follows the epoch's horizon
+
     def make_model_buffer(
         self,
         buffer_size: int,
@@ -106,7 +110,7 @@ class MBPORollout(RolloutStrategy):
         batch_size: int,
     ) -> ReplayBuffer:
         # one column per rollout row, as MBPO's rounds always store batch_size rows per step
-        return ReplayBuffer(
+        return RetainedReplayBuffer(
             buffer_size, observation_space, action_space, device=device, n_envs=batch_size, handle_timeout_termination=True
         )
 
