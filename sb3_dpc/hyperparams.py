@@ -1,7 +1,6 @@
 """Reading rl-zoo-style YAML hyperparameters (keyed by env id, with a ``default:`` block) and validating them."""
 
 import inspect
-import numbers
 import os
 from collections.abc import Callable
 from pathlib import Path
@@ -13,6 +12,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_dpc.algos import ALGOS, SACDPC
 from sb3_dpc.rollouts import rollout_kwargs_names
+from sb3_dpc.utils import is_int, is_number
 from sb3_dpc.world_models import BridgeWorldModel, NaiveWorldModel, WorldModel
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "zoo_configs"
@@ -114,14 +114,6 @@ def _defaults(algo: str) -> dict[str, Any]:
     }
 
 
-def _is_int(value: Any) -> bool:
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, bool)
-
-
 def _argument_names(function: Callable[..., Any], skip: int) -> list[str]:
     return list(inspect.signature(function).parameters)[skip:]
 
@@ -150,30 +142,28 @@ def check_values(params: dict[str, Any], algo: str, where: str) -> None:
     positive = ("n_timesteps", "eval_episodes", "n_envs", "buffer_size", "batch_size", "model_train_freq")
     positive += ("rollout_batch_size", "epoch_length", "model_retain_epochs", "kstep_horizon", "kstep_eval_freq")
     for key in positive:
-        if key in params and not (_is_int(params[key]) and params[key] >= 1):
+        if key in params and not (is_int(params[key]) and params[key] >= 1):
             fail(key, "an integer >= 1")
-    if "eval_freq" in params and not (
-        _is_int(params["eval_freq"]) and (params["eval_freq"] >= 1 or params["eval_freq"] == -1)
-    ):
+    if "eval_freq" in params and not (is_int(params["eval_freq"]) and (params["eval_freq"] >= 1 or params["eval_freq"] == -1)):
         fail("eval_freq", "an integer >= 1 (env steps between evaluations) or -1 (no evaluation)")
-    if "learning_starts" in params and not (_is_int(params["learning_starts"]) and params["learning_starts"] >= 0):
+    if "learning_starts" in params and not (is_int(params["learning_starts"]) and params["learning_starts"] >= 0):
         fail("learning_starts", "an integer >= 0")
     if "gradient_steps" in params and not (
-        _is_int(params["gradient_steps"]) and (params["gradient_steps"] >= 1 or params["gradient_steps"] == -1)
+        is_int(params["gradient_steps"]) and (params["gradient_steps"] >= 1 or params["gradient_steps"] == -1)
     ):
         fail("gradient_steps", "an integer >= 1, or -1 (as many as env steps)")
     for key in ("gamma", "tau", "real_ratio"):
-        if key in params and not (_is_number(params[key]) and 0.0 <= params[key] <= 1.0):
+        if key in params and not (is_number(params[key]) and 0.0 <= params[key] <= 1.0):
             fail(key, "a number in [0, 1]")
-    if "learning_rate" in params and not (_is_number(params["learning_rate"]) and params["learning_rate"] > 0):
+    if "learning_rate" in params and not (is_number(params["learning_rate"]) and params["learning_rate"] > 0):
         fail("learning_rate", "a number > 0")
     train_freq = params.get("train_freq")
     if "train_freq" in params and not (
-        (_is_int(train_freq) and train_freq >= 1)
+        (is_int(train_freq) and train_freq >= 1)
         or (
             isinstance(train_freq, (list, tuple))
             and len(train_freq) == 2
-            and _is_int(train_freq[0])
+            and is_int(train_freq[0])
             and train_freq[0] >= 1
             and train_freq[1] in ("step", "episode")
         )
@@ -201,7 +191,7 @@ def _check_mapping_keys(params: dict[str, Any], algo: str, where: str) -> None:
         if unknown:
             raise ValueError(f"unknown {key} {unknown} in {where} for {algo}; allowed: {names}")
     for name, value in (params.get("model_fit_kwargs") or {}).items():
-        if value is not None and not (_is_int(value) and value >= 1):
+        if value is not None and not (is_int(value) and value >= 1):
             raise ValueError(f"model_fit_kwargs {name} in {where} for {algo} must be an integer >= 1 or null, got {value!r}")
 
 
@@ -217,7 +207,7 @@ def _check_run_wrappers(params: dict[str, Any], algo: str, where: str, fail: Cal
     frame_stack = params.get("frame_stack")
     if frame_stack is None:
         return
-    if not (_is_int(frame_stack) and frame_stack >= 1):
+    if not (is_int(frame_stack) and frame_stack >= 1):
         fail("frame_stack", "an integer >= 1 (frames stacked by VecFrameStack)")
     if ALGOS[algo].world_model is not None:
         raise ValueError(

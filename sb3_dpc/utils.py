@@ -1,12 +1,23 @@
 """Small shared helpers: typed ``key:value`` parsing for the CLIs and atomic file writes."""
 
 import json
+import numbers
 import os
 import tempfile
 from collections.abc import Sequence
 from typing import Any
 
 import yaml
+
+
+def is_int(value: Any) -> bool:
+    """An integer (Python's or numpy's), not a bool."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def is_number(value: Any) -> bool:
+    """A real number (Python's or numpy's), not a bool."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
 
 
 def parse_key_values(pairs: Sequence[str] | None, flag: str = "--kwargs") -> dict[str, Any]:

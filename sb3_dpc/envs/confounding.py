@@ -10,17 +10,14 @@ from typing import NamedTuple
 
 import numpy as np
 
+from sb3_dpc.utils import is_number
+
 CONFOUNDING_STRUCTURES: tuple[str, ...] = ("paper", "complex", "exclusion_violation", "completeness_violation", "none")
 _HERMITE_NODES, _HERMITE_WEIGHTS = np.polynomial.hermite_e.hermegauss(80)  # E[f(U)], U ~ N(0, 1)
 
 
 def _gaussian_expectation(values: np.ndarray) -> float:
     return float((_HERMITE_WEIGHTS * values).sum() / np.sqrt(2 * np.pi))
-
-
-def is_real(value: object) -> bool:
-    """A real number (int or float, numpy's too), not a bool."""
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
 
 
 class ConfounderDraw(NamedTuple):
@@ -82,9 +79,9 @@ class ConfoundingProcess:
             ("state_confounding", state_confounding),
             ("reward_confounding", reward_confounding),
         ):
-            if not is_real(value) or not np.isfinite(value) or value < 0:
+            if not is_number(value) or not np.isfinite(value) or value < 0:
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-        if proxy_noise is not None and (not is_real(proxy_noise) or not np.isfinite(proxy_noise) or proxy_noise < 0):
+        if proxy_noise is not None and (not is_number(proxy_noise) or not np.isfinite(proxy_noise) or proxy_noise < 0):
             raise ValueError(f"proxy_noise must be a finite number >= 0 or None (the seed's values), got {proxy_noise!r}")
         self.structure = structure
         self.action_dim = int(action_dim)

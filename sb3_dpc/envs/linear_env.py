@@ -13,9 +13,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from sb3_dpc.envs.confounding import ConfoundingProcess, is_real
+from sb3_dpc.envs.confounding import ConfoundingProcess
 from sb3_dpc.envs.mujoco_env import InterventionalMean, monte_carlo_mean
 from sb3_dpc.envs.termination import TerminationFn, never
+from sb3_dpc.utils import is_int, is_number
 
 LINEAR_TASK_CODE = -1.0  # sim_state[0] of the analytic env (MuJoCo tasks use their index in TASKS)
 
@@ -54,11 +55,11 @@ class ConfoundedLinearEnv(gym.Env):
         proxy_noise: float | None = None,
     ):
         for name, dim in (("state_dim", state_dim), ("action_dim", action_dim)):
-            if not isinstance(dim, (int, np.integer)) or isinstance(dim, bool) or dim < 1:
+            if not is_int(dim) or dim < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {dim!r}")
-        if not is_real(spectral_radius) or not 0 < spectral_radius < 1:
+        if not is_number(spectral_radius) or not 0 < spectral_radius < 1:
             raise ValueError(f"spectral_radius must be a number in (0, 1), got {spectral_radius!r}")
-        if not is_real(noise_std) or not np.isfinite(noise_std) or noise_std < 0:
+        if not is_number(noise_std) or not np.isfinite(noise_std) or noise_std < 0:
             raise ValueError(f"noise_std must be a finite number >= 0, got {noise_std!r}")
         self.task = "Linear"
         self.state_dim, self.noise_std = state_dim, float(noise_std)
