@@ -11,21 +11,20 @@ import difflib
 import os
 import shutil
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import yaml
-from rl_zoo3.callbacks import SaveVecNormalizeCallback
 from stable_baselines3 import SAC
-from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
+from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_dpc.algos import ALGOS, SACDPC
 from sb3_dpc.envs.registration import resolve_env_id
 from sb3_dpc.hyperparams import RUN_KEYS, check_keys, check_values, config_path, load_hyperparams, merge_params
 from sb3_dpc.utils import atomic_write_json, atomic_write_text
 from sb3_dpc.zoo.agents import build_agent, load_agent, load_replay_buffer
+from sb3_dpc.zoo.callbacks import AtomicCheckpointCallback, AtomicEvalCallback, AtomicSaveVecNormalizeCallback, atomic_save
 from sb3_dpc.zoo.deployment import open_run
 from sb3_dpc.zoo.envs import check_confounded_env, check_env_kwargs, make_envs, train_env_kwargs
 from sb3_dpc.zoo.layout import RunFolder, next_run_folder, tb_log_name
@@ -144,24 +143,6 @@ def resolve_run(
     return env_id, algo, resolved
 
 
-def _atomic_save(save: Callable[[str], None], path: Path) -> None:
-    """Write ``path`` through ``save(tmp)`` and ``os.replace`` (a crash never leaves a partial file)."""
-    tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
-    save(str(tmp))
-    os.replace(tmp, path)
-
-
-class AtomicSaveVecNormalizeCallback(SaveVecNormalizeCallback):
-    """The zoo's callback on each new best model, writing ``vecnormalize.pkl`` atomically (a kill never truncates it)."""
-
-    def _on_step(self) -> bool:
-        vec_normalize = self.model.get_vec_normalize_env()
-        if self.n_calls % self.save_freq == 0 and vec_normalize is not None:
-            name = "vecnormalize.pkl" if self.name_prefix is None else f"{self.name_prefix}_{self.num_timesteps}_steps.pkl"
-            _atomic_save(vec_normalize.save, Path(self.save_path) / name)
-        return True
-
-
 def _callbacks(
     run: RunFolder,
     eval_env: Any,
@@ -175,14 +156,14 @@ def _callbacks(
     callbacks: list[BaseCallback] = [progress_callback()] if progress else []
     if save_freq > 0:
         callbacks.append(
-            CheckpointCallback(max(save_freq // n_envs, 1), str(run.path), name_prefix="rl_model", verbose=verbose)
+            AtomicCheckpointCallback(max(save_freq // n_envs, 1), str(run.path), name_prefix="rl_model", verbose=verbose)
         )
     if resolved["eval_freq"] > 0:
         on_best = (
             AtomicSaveVecNormalizeCallback(save_freq=1, save_path=str(run.params_dir)) if resolved.get("normalize") else None
         )
         callbacks.append(
-            EvalCallback(
+            AtomicEvalCallback(
                 eval_env,
                 callback_on_new_best=on_best,
                 n_eval_episodes=n_eval_episodes,
@@ -197,11 +178,11 @@ def _callbacks(
 
 
 def _save(agent: SAC, run: RunFolder, resolved: dict[str, Any], save_replay_buffer: bool, timing: dict[str, Any]) -> None:
-    _atomic_save(agent.save, run.model_file)
+    atomic_save(agent.save, run.model_file)
     if save_replay_buffer:
-        _atomic_save(agent.save_replay_buffer, run.replay_buffer_file)
+        atomic_save(agent.save_replay_buffer, run.replay_buffer_file)
     if resolved.get("normalize"):
-        _atomic_save(agent.get_vec_normalize_env().save, run.vecnormalize_file)
+        atomic_save(agent.get_vec_normalize_env().save, run.vecnormalize_file)
     if isinstance(agent, SACDPC):
         agent.world_model.save(run.world_model_file)
         callback = agent.dynamics_callback

@@ -1,0 +1,104 @@
+"""
+The zoo's file-writing callbacks, writing every file through a partial file and ``os.replace``: a run killed while
+it saves (a sweep's time limit, Ctrl-C twice, a lost node) keeps the previous complete ``evaluations.npz``,
+``best_model.zip`` or ``vecnormalize.pkl`` instead of a truncated one, and never leaves a truncated checkpoint under
+a name that ``--load-last-checkpoint`` would pick. SB3's and the zoo's callbacks write straight to the final name.
+"""
+
+import os
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+from rl_zoo3.callbacks import SaveVecNormalizeCallback
+from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
+
+PARTIAL = ".partial"
+BEST_MODEL = "best_model.zip"  # the name EvalCallback gives it
+
+
+def atomic_save(save: Callable[[str], None], path: str | os.PathLike[str]) -> None:
+    """Write ``path`` through ``save(tmp)`` and ``os.replace`` (a crash never leaves a partial file at ``path``)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}{PARTIAL}{path.suffix}")
+    try:
+        save(str(tmp))
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _staged_call(step: Callable[[], bool], staged: list[tuple[str, str]]) -> bool:
+    """
+    Run a callback step that writes to the staging names of ``staged`` (staging, final) pairs, then move what it wrote
+    into place; if the step raises, remove what it wrote instead (the final names keep their previous files).
+    """
+    try:
+        result = step()
+    except BaseException:
+        for source, _ in staged:
+            Path(source).unlink(missing_ok=True)
+        raise
+    for source, final in staged:
+        if os.path.exists(source):
+            os.replace(source, final)
+    return result
+
+
+class AtomicSaveVecNormalizeCallback(SaveVecNormalizeCallback):
+    """The zoo's callback on each new best model, writing ``vecnormalize.pkl`` atomically."""
+
+    def _on_step(self) -> bool:
+        vec_normalize = self.model.get_vec_normalize_env()
+        if self.n_calls % self.save_freq == 0 and vec_normalize is not None:
+            name = "vecnormalize.pkl" if self.name_prefix is None else f"{self.name_prefix}_{self.num_timesteps}_steps.pkl"
+            atomic_save(vec_normalize.save, Path(self.save_path) / name)
+        return True
+
+
+class AtomicCheckpointCallback(CheckpointCallback):
+    """SB3's ``CheckpointCallback`` whose checkpoints (agent, replay buffer, VecNormalize) are written atomically."""
+
+    def _init_callback(self) -> None:
+        super()._init_callback()
+        self._staged: list[tuple[str, str]] = []
+
+    def _on_step(self) -> bool:
+        self._staged.clear()
+        return _staged_call(super()._on_step, self._staged)
+
+    def _checkpoint_path(self, checkpoint_type: str = "", extension: str = "") -> str:
+        final = super()._checkpoint_path(checkpoint_type, extension)
+        folder, name = os.path.split(final)
+        stem, suffix = os.path.splitext(name)
+        staged = os.path.join(folder, f".{stem}{PARTIAL}{suffix}")
+        self._staged.append((staged, final))
+        return staged
+
+
+class AtomicEvalCallback(EvalCallback):
+    """
+    SB3's ``EvalCallback`` whose ``evaluations.npz`` and ``best_model.zip`` are written atomically: an evaluation
+    writes them into a staging name (``.evaluations.partial.npz``, a ``.partial/`` folder) and moves them into place.
+    """
+
+    def _on_step(self) -> bool:
+        if not (self.eval_freq > 0 and self.n_calls % self.eval_freq == 0):
+            return super()._on_step()
+        log_path, best_path = self.log_path, self.best_model_save_path
+        staged: list[tuple[str, str]] = []
+        if log_path is not None:
+            folder, name = os.path.split(log_path)
+            self.log_path = os.path.join(folder, f".{name}{PARTIAL}")
+            staged.append((f"{self.log_path}.npz", f"{log_path}.npz"))
+        if best_path is not None:
+            self.best_model_save_path = os.path.join(best_path, PARTIAL)
+            os.makedirs(self.best_model_save_path, exist_ok=True)
+            staged.append((os.path.join(self.best_model_save_path, BEST_MODEL), os.path.join(best_path, BEST_MODEL)))
+        try:
+            return _staged_call(super()._on_step, staged)
+        finally:
+            self.log_path, self.best_model_save_path = log_path, best_path
+            if best_path is not None:
+                shutil.rmtree(os.path.join(best_path, PARTIAL), ignore_errors=True)

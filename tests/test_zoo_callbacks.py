@@ -1,0 +1,62 @@
+"""The atomic file-writing callbacks: what they write, and that a save that fails leaves the previous files whole."""
+
+import os
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3 import SAC
+from stable_baselines3.common.monitor import Monitor
+
+from sb3_dpc.zoo.callbacks import AtomicCheckpointCallback, AtomicEvalCallback
+
+
+@pytest.fixture
+def agent() -> SAC:
+    th.set_num_threads(1)
+    return SAC("MlpPolicy", "Pendulum-v1", learning_starts=10**6, buffer_size=1000, seed=0)
+
+
+def _broken_save(path, *args, **kwargs) -> None:
+    """A save killed halfway: a truncated file, then the error."""
+    path = str(path)
+    with open(path if path.endswith((".zip", ".pkl")) else f"{path}.zip", "wb") as handle:
+        handle.write(b"PK\x03")
+    raise OSError("disk full")
+
+
+def test_eval_callback_writes_the_zoo_files_and_keeps_them_when_a_save_fails(agent, tmp_path, monkeypatch) -> None:
+    eval_env = Monitor(gym.make("Pendulum-v1", max_episode_steps=20))
+    callback = AtomicEvalCallback(
+        eval_env, n_eval_episodes=1, eval_freq=1, log_path=str(tmp_path), best_model_save_path=str(tmp_path)
+    )
+    agent.learn(2, callback=callback)
+    assert sorted(os.listdir(tmp_path)) == ["best_model.zip", "evaluations.npz"]
+    assert list(np.load(tmp_path / "evaluations.npz")["timesteps"]) == [1, 2]
+    best = SAC.load(tmp_path / "best_model.zip")
+
+    callback.best_mean_reward = -np.inf  # the next evaluation is a new best, whose save fails
+    monkeypatch.setattr(agent, "save", _broken_save)
+    with pytest.raises(OSError, match="disk full"):
+        callback.on_step()
+    assert sorted(os.listdir(tmp_path)) == ["best_model.zip", "evaluations.npz"]
+    assert list(np.load(tmp_path / "evaluations.npz")["timesteps"]) == [1, 2]
+    restored = SAC.load(tmp_path / "best_model.zip")
+    for mine, theirs in zip(restored.policy.parameters(), best.policy.parameters(), strict=True):
+        assert th.equal(mine, theirs)
+
+
+def test_checkpoint_callback_writes_whole_checkpoints_only(agent, tmp_path, monkeypatch) -> None:
+    callback = AtomicCheckpointCallback(1, str(tmp_path), name_prefix="rl_model", save_replay_buffer=True)
+    agent.learn(2, callback=callback)
+    expected = ["rl_model_1_steps.zip", "rl_model_2_steps.zip", "rl_model_replay_buffer_1_steps.pkl",
+                "rl_model_replay_buffer_2_steps.pkl"]  # fmt: skip
+    assert sorted(os.listdir(tmp_path)) == expected
+    SAC.load(tmp_path / "rl_model_2_steps.zip")
+
+    monkeypatch.setattr(agent, "save", _broken_save)
+    agent.num_timesteps = 3
+    with pytest.raises(OSError, match="disk full"):
+        callback.on_step()
+    assert sorted(os.listdir(tmp_path)) == expected  # no truncated rl_model_3_steps.zip for --load-last-checkpoint
