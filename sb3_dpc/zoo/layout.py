@@ -16,8 +16,9 @@ The RL Zoo's run-folder layout, so that rl_zoo3's loaders and plotting scripts r
             command.txt         the command line
             vecnormalize.pkl    VecNormalize statistics (normalize)
 
-Tensorboard: ``<tensorboard_log>/<env_id>/<ALGO>_<K>``. Every file is written atomically (a partial file and
-``os.replace``; :mod:`sb3_dpc.zoo.callbacks`), so a killed run keeps the previous complete version of each.
+Tensorboard: ``<tensorboard_log>/<env_id>/<ALGO>_<K>``. Every file written whole (all but the appended monitor and
+tensorboard logs) goes through a partial file and ``os.replace`` (:mod:`sb3_dpc.zoo.callbacks`), so a killed run
+keeps the previous complete version of each.
 """
 
 import os
