@@ -18,7 +18,7 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 
 from sb3_dpc.buffers import ProxyReplayBuffer
 from sb3_dpc.callbacks import DPCDynamicsCallback
-from sb3_dpc.envs.termination import TerminationFn, never
+from sb3_dpc.envs.termination import TerminationFn
 from sb3_dpc.rollouts import RolloutStrategy, check_rollout_strategy, check_schedule, make_rollout_strategy
 from sb3_dpc.sac_step import critic_frozen_in_actor_loss
 from sb3_dpc.world_models import WORLD_MODELS, WorldModel, make_world_model
@@ -124,7 +124,7 @@ class SACDPC(SAC):
         self.rollout_kwargs = dict(rollout_kwargs or {})
         self.env_task: str | None = None  # the env's task (MACURA's per-task defaults), saved with the agent
         self.rollout_strategy: RolloutStrategy | None = None
-        self.termination_fn: TerminationFn = never
+        self.termination_fn: TerminationFn | None = None  # the env's (DPCDynamicsCallback refuses an env without one)
         self.dynamics_callback: DPCDynamicsCallback | None = None
         if _init_setup_model:
             self._setup_model()
@@ -189,10 +189,16 @@ class SACDPC(SAC):
             kstep_horizon=self.kstep_horizon,
             kstep_eval_freq=self.kstep_eval_freq,
             reference_world_model=self.reference_world_model,
-            seed=self.seed,
+            seed=self._callback_seed(),
             rollout_strategy=self.rollout_strategy,
             verbose=self.verbose,
         )
+
+    def _callback_seed(self) -> int | None:
+        # the agent's seed for the first learn; a continued run (learn again) gets a new stream, not the first one again
+        if self.seed is None or self.num_timesteps == 0:
+            return self.seed
+        return int(np.random.SeedSequence([self.seed, self.num_timesteps]).generate_state(1)[0])
 
     def learn(
         self: SelfSACDPC,

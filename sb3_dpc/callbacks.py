@@ -153,6 +153,8 @@ class DPCDynamicsCallback(BaseCallback):
         self.kstep_n_starts = kstep_n_starts
         self.kstep_mc_samples = kstep_mc_samples
         self.rng = np.random.default_rng(seed)
+        # the k-step evaluation draws from its own stream, so measuring the model does not change the training run
+        self.kstep_rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
         self.model_buffer: ReplayBuffer | None = None
         self.rounds_per_epoch = 1
         self.n_fits = 0
@@ -257,6 +259,7 @@ class DPCDynamicsCallback(BaseCallback):
         self.logger.record("model/holdout_loss", stats["holdout_loss"])
         self.logger.record("model/fit_seconds", fit_seconds)
         self.logger.record("model/fit_epochs", stats["epochs"])
+        self.logger.record("model/updated_members", stats["updated_members"])
         self.logger.record("model/real_transitions", len(real.obs))
         for name, value in result.metrics.items():
             self.logger.record(f"model/{name}", value)
@@ -296,7 +299,7 @@ class DPCDynamicsCallback(BaseCallback):
         if len(candidates) == 0:
             return {}
         next_obs = real.next_obs
-        rows = self.rng.choice(candidates, size=min(self.kstep_n_starts, len(candidates)), replace=False)
+        rows = self.kstep_rng.choice(candidates, size=min(self.kstep_n_starts, len(candidates)), replace=False)
         obs, actions = next_obs[rows], []
         policy = self.rollout_policy()
         for _ in range(self.kstep_horizon):
@@ -309,7 +312,7 @@ class DPCDynamicsCallback(BaseCallback):
             next_obs[rows],
             np.stack(actions, axis=1),
             self.kstep_mc_samples,
-            int(self.rng.integers(2**31)),
+            int(self.kstep_rng.integers(2**31)),
         )
         models = {"": self.world_model} | (
             {"reference_": self.reference_world_model} if self.reference_world_model is not None else {}

@@ -437,3 +437,48 @@ def test_load_and_continue_learning(with_buffer: bool, tmp_path) -> None:
         assert callback.n_skipped_fits == 0 and callback.n_fits == 2  # at 201 (due at once) and 301
     else:
         assert callback.n_skipped_fits == 3 and callback.n_fits == 2  # 1-3 rows are too few; fits at 204 and 304
+
+
+def _model_buffer_after(agent: SACDPC, steps: int) -> np.ndarray:
+    agent.learn(steps)
+    buffer = agent.dynamics_callback.model_buffer
+    return buffer.observations[: buffer.size()].copy()
+
+
+def test_measuring_the_model_does_not_change_the_training_run() -> None:
+    """The k-step evaluation draws from its own stream: the same seed fills the same model buffer with or without it."""
+    th.set_num_threads(1)
+    buffers = []
+    for oracle_env in (None, gym.make(LINEAR_ENV_ID)):
+        env = make_vec_env(LINEAR_ENV_ID, n_envs=1, seed=0)
+        agent = SACDPC("MlpPolicy", env, world_model="naive", oracle_env=oracle_env, seed=0, kstep_eval_freq=1,
+                       device="cpu", **TINY_AGENT)  # fmt: skip
+        buffers.append(_model_buffer_after(agent, 300))
+    assert len(agent.dynamics_callback.kstep_errors) == 2
+    np.testing.assert_array_equal(*buffers)
+
+
+def test_a_continued_run_draws_new_rollout_randomness(monkeypatch: pytest.MonkeyPatch) -> None:
+    """learn() builds a new callback each call; a continued run must not replay the first call's random stream."""
+    th.set_num_threads(1)
+    seeds = []
+    original_init = DPCDynamicsCallback.__init__
+
+    def init(self, *args, seed=None, **kwargs):
+        seeds.append(seed)
+        original_init(self, *args, seed=seed, **kwargs)
+
+    monkeypatch.setattr(DPCDynamicsCallback, "__init__", init)
+    env = make_vec_env(LINEAR_ENV_ID, n_envs=1, seed=0)
+    agent = SACDPC("MlpPolicy", env, world_model="naive", seed=0, device="cpu", **TINY_AGENT)
+    agent.learn(100)
+    agent.learn(100, reset_num_timesteps=False)
+    assert seeds[0] == 0 and seeds[1] not in (None, 0)
+
+
+def test_an_env_without_a_termination_function_is_refused() -> None:
+    env = make_vec_env(LINEAR_ENV_ID, n_envs=1, seed=0)
+    del env.envs[0].unwrapped.termination_fn
+    agent = SACDPC("MlpPolicy", env, world_model="naive", seed=0, device="cpu", **TINY_AGENT)
+    with pytest.raises(ValueError, match="no `termination_fn` attribute"):
+        agent.learn(10)

@@ -578,6 +578,15 @@ def test_fit_stops_early_and_reports(tiny_data: Transitions) -> None:
     assert sorted(model.elites.tolist()) == model.elites.tolist() and len(model.elites) == 2
 
 
+def test_fit_reports_the_members_it_updated(tiny_data: Transitions) -> None:
+    model = tiny_model("naive", max_epochs=30)
+    assert model.fit(tiny_data)["updated_members"] == model.ensemble_size  # fresh weights: every member improves
+    before = [param.detach().clone() for param in model.network.parameters()]
+    model.improvement_threshold = 1.0  # a held-out MSE would have to turn negative to count
+    assert model.fit(tiny_data)["updated_members"] == 0
+    assert all(th.equal(old, new) for old, new in zip(before, model.network.parameters(), strict=True))
+
+
 def test_make_world_model_and_constructor_errors() -> None:
     assert isinstance(make_world_model("naive", 3, 2, 2), NaiveWorldModel)
     bridge = make_world_model("bridge", 3, 2, (4, 1))

@@ -325,7 +325,7 @@ class WorldModel(ABC):
             (the bridge's 512 rows against the naive model's 256); with ``max_gradient_steps`` the tighter cap applies
         :return: ``train_loss`` (mean data loss of the last epoch, over members), ``holdout_loss`` (mean
             held-out loss of the elites), ``fit_seconds``, ``epochs``, ``gradient_steps``, ``n_train``,
-            ``n_holdout``
+            ``n_holdout``, ``updated_members`` (members whose weights this fit changed; the others keep theirs)
         """
         start = time.perf_counter()
         self._check_transitions(data)
@@ -352,6 +352,7 @@ class WorldModel(ABC):
         with th.no_grad():
             best_loss = self._holdout_loss(holdout)
         snapshot = [param.detach().clone() for param in self.network.parameters()]
+        updated = th.zeros_like(best_loss, dtype=th.bool)
         epochs = gradient_steps = epochs_since_improvement = 0
         train_loss = float("nan")
         while max_epochs is None or epochs < max_epochs:
@@ -375,6 +376,7 @@ class WorldModel(ABC):
                 # MBPO's snapshot rule, written so it also holds for a (possibly negative) U-statistic
                 improved = holdout_loss < best_loss - self.improvement_threshold * best_loss.abs()
                 best_loss = th.where(improved, holdout_loss, best_loss)
+                updated |= improved
                 for param, saved in zip(self.network.parameters(), snapshot, strict=True):
                     saved[improved] = param.detach()[improved]
             epochs_since_improvement = 0 if bool(improved.any()) or self._warming_up() else epochs_since_improvement + 1
@@ -396,6 +398,7 @@ class WorldModel(ABC):
             "gradient_steps": float(gradient_steps),
             "n_train": float(n_train),
             "n_holdout": float(n_holdout),
+            "updated_members": float(updated.sum()),
         }
 
     # ----------------------------------------------------------------------------------------------------
