@@ -40,7 +40,8 @@ class SACDPC(SAC):
     :param proxy_dim: size of W and Z (default: read from the env's ``confounding.proxy_dim``)
     :param model_train_freq: env steps between model fits (MBPO 250)
     :param rollout_batch_size: start states per rollout round (MBPO 100k)
-    :param rollout_schedule: ``[e0, e1, k0, k1]`` horizon schedule (MBPO per task; used by ``rollout_strategy="mbpo"``)
+    :param rollout_schedule: ``[e0, e1, k0, k1]`` horizon schedule over epochs since ``learning_starts`` (MBPO per task;
+        used by ``rollout_strategy="mbpo"``)
     :param epoch_length: env steps per epoch of the schedule (MBPO 1000)
     :param model_retain_epochs: epochs of model rollouts kept
     :param real_ratio: share of real rows in SAC's batches (seed Algorithm 1: 0; MBPO 0.05)

@@ -76,8 +76,9 @@ class DPCDynamicsCallback(BaseCallback):
     :param world_model: the bridge or naive world model (fitted in place)
     :param model_train_freq: env steps between fits (MBPO: 250)
     :param rollout_batch_size: rows (start states) per rollout round (MBPO: 100k)
-    :param rollout_schedule: ``[e0, e1, k0, k1]`` horizon schedule over epochs of ``epoch_length`` env steps, of
-        the default MBPO strategy (unused when ``rollout_strategy`` is given)
+    :param rollout_schedule: ``[e0, e1, k0, k1]`` horizon schedule over epochs of ``epoch_length`` env steps counted
+        from ``learning_starts`` (as MBPO's, from the end of its initial exploration), of the default MBPO strategy
+        (unused when ``rollout_strategy`` is given)
     :param epoch_length: env steps per epoch (MBPO: 1000)
     :param model_retain_epochs: epochs of rollouts the model buffer keeps: a :class:`RetainedReplayBuffer` serves the
         newest ``model_retain_epochs`` x rounds per epoch x the current epoch's round bound (MBPO's pool, which follows
@@ -195,6 +196,11 @@ class DPCDynamicsCallback(BaseCallback):
     def _on_step(self) -> bool:
         return True
 
+    def epoch(self) -> int:
+        """The schedule's epoch: whole ``epoch_length`` spans since ``learning_starts`` (MBPO counts its epochs from
+        the end of its initial exploration, so Hopper's [20, 150, 1, 15] starts growing 20 epochs after it)."""
+        return max(self.num_timesteps - self.learning_starts, 0) // self.epoch_length
+
     def rollout_policy(self) -> NormalizedObsPolicy:
         """The agent's policy acting on raw observations (normalised first when the training env is a VecNormalize)."""
         return NormalizedObsPolicy(self.model.policy, self.model.get_vec_normalize_env())
@@ -234,7 +240,7 @@ class DPCDynamicsCallback(BaseCallback):
         if self.reference_world_model is not None:
             self.reference_world_model.fit(real, **self.fit_kwargs)
         self.n_fits += 1
-        epoch = self.num_timesteps // self.epoch_length
+        epoch = self.epoch()
         if isinstance(self.model_buffer, RetainedReplayBuffer):  # MBPO's pool size for this epoch (a plain buffer: its ring)
             rows = self.model_retain_epochs * self.rounds_per_epoch
             rows *= self.rollout_strategy.stored_per_round(self.rollout_batch_size, epoch)

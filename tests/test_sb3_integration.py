@@ -374,7 +374,7 @@ def test_mbpo_model_pool_follows_the_scheduled_horizon(monkeypatch) -> None:
         fits = self.n_fits
         original(self)
         if self.n_fits > fits:
-            seen.append((self.num_timesteps // self.epoch_length, self.model_buffer.size(), self.model_buffer.retained))
+            seen.append((self.epoch(), self.model_buffer.size(), self.model_buffer.retained))
 
     monkeypatch.setattr(DPCDynamicsCallback, "_on_rollout_end", recording)
     kwargs = {**TINY_AGENT, "rollout_schedule": [1, 5, 1, 5], "model_train_freq": 50, "learning_starts": 100}
@@ -388,7 +388,7 @@ def test_mbpo_model_pool_follows_the_scheduled_horizon(monkeypatch) -> None:
         assert retained == 2 * horizon  # slots of 50 rows: 2 rounds of this epoch's horizon
         held = min(min(held, retained) + horizon, retained)
         assert size == held
-    assert [epoch for epoch, _, _ in seen][:2] == [1, 1] and seen[1][1] == 2  # epoch 1 (horizon 1): 2 slots, not 10
+    assert [epoch for epoch, _, _ in seen][:3] == [0, 0, 1] and seen[1][1] == 2  # epoch 0 (horizon 1): 2 slots, not 10
     assert seen[-1][1] == 10  # the full pool at horizon 5
 
 

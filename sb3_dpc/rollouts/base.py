@@ -117,7 +117,7 @@ class RolloutStrategy(ABC):
         :param model_buffer: the buffer from :meth:`make_model_buffer`
         :param termination_fn: the task's vectorised termination
         :param batch_size: rollout rows
-        :param epoch: the current epoch (env steps // ``epoch_length``), for scheduled strategies
+        :param epoch: the current epoch (env steps since ``learning_starts`` // ``epoch_length``), for scheduled strategies
         :param rng: source of all randomness of the round
         """
 

@@ -17,7 +17,7 @@ default: &cpu-defaults
   policy_kwargs: {net_arch: [256, 256], optimizer_kwargs: {fused: true}}
   model_train_freq: 250
   rollout_batch_size: 5000
-  rollout_schedule: [2, 10, 1, 1]
+  rollout_schedule: [0, 8, 1, 1]
   epoch_length: 1000
   model_retain_epochs: 1
   real_ratio: 0.0
@@ -28,7 +28,7 @@ default: &cpu-defaults
 
 ConfoundedHopper-v0:
   <<: *cpu-defaults
-  rollout_schedule: [2, 15, 1, 5]
+  rollout_schedule: [0, 13, 1, 5]
 
 ConfoundedWalker2d-v0:
   <<: *cpu-defaults
@@ -38,7 +38,7 @@ ConfoundedHalfCheetah-v0:
 
 ConfoundedAnt-v0:
   <<: *cpu-defaults
-  rollout_schedule: [2, 10, 1, 5]
+  rollout_schedule: [0, 8, 1, 5]
 
 ConfoundedSwimmer-v0:
   <<: *cpu-defaults
