@@ -9,6 +9,7 @@ import os
 import shutil
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from rl_zoo3.callbacks import SaveVecNormalizeCallback
 from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
@@ -17,19 +18,7 @@ PARTIAL = ".partial"
 BEST_MODEL = "best_model.zip"  # the name EvalCallback gives it
 
 
-def atomic_save(save: Callable[[str], None], path: str | os.PathLike[str]) -> None:
-    """Write ``path`` through ``save(tmp)`` and ``os.replace`` (a crash never leaves a partial file at ``path``)."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.stem}{PARTIAL}{path.suffix}")
-    try:
-        save(str(tmp))
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def _staged_call(step: Callable[[], bool], staged: list[tuple[str, str]]) -> bool:
+def _staged_call(step: Callable[[], Any], staged: list[tuple[str, str]]) -> Any:
     """
     Run a callback step that writes to the staging names of ``staged`` (staging, final) pairs, then move what it wrote
     into place; if the step raises, remove what it wrote instead (the final names keep their previous files).
@@ -44,6 +33,13 @@ def _staged_call(step: Callable[[], bool], staged: list[tuple[str, str]]) -> boo
         if os.path.exists(source):
             os.replace(source, final)
     return result
+
+
+def atomic_save(save: Callable[[str], None], path: str | os.PathLike[str]) -> None:
+    """Write ``path`` through ``save(tmp)`` and ``os.replace`` (a crash never leaves a partial file at ``path``)."""
+    path = Path(path)
+    tmp = str(path.with_name(f".{path.stem}{PARTIAL}{path.suffix}"))
+    _staged_call(lambda: save(tmp), [(tmp, str(path))])
 
 
 class AtomicSaveVecNormalizeCallback(SaveVecNormalizeCallback):
