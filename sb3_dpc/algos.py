@@ -57,6 +57,9 @@ class SACDPC(SAC):
         (:class:`~sb3_dpc.rollouts.M2ACRollout`) or "macura" (:class:`~sb3_dpc.rollouts.MACURARollout`)
     :param rollout_kwargs: the strategy's constructor arguments (M2AC: ``horizon``, ``penalty_coef``; MACURA:
         ``zeta``, ``xi``, ``max_horizon``, ``border_history``; missing ζ, ξ come from the env's ``task``)
+    :param termination_fn: the task's vectorised termination ``(obs, action, next_obs) -> bool (n,)`` for the model
+        rollouts (default: the env's ``termination_fn`` attribute, as sb3_dpc's envs have; an env without one needs it,
+        e.g. ``sb3_dpc.envs.termination.never`` for a task whose episodes only end by time-out)
     :param kwargs: SAC's arguments (``learning_starts`` is MBPO's warm-up, ``gradient_steps`` its G)
     """
 
@@ -81,6 +84,7 @@ class SACDPC(SAC):
         reference_world_model_kwargs: dict[str, Any] | None = None,
         rollout_strategy: str = "mbpo",
         rollout_kwargs: dict[str, Any] | None = None,
+        termination_fn: TerminationFn | None = None,
         _init_setup_model: bool = True,
         **kwargs: Any,
     ):
@@ -125,7 +129,7 @@ class SACDPC(SAC):
         self.rollout_kwargs = dict(rollout_kwargs or {})
         self.env_task: str | None = None  # the env's task (MACURA's per-task defaults), saved with the agent
         self.rollout_strategy: RolloutStrategy | None = None
-        self.termination_fn: TerminationFn | None = None  # the env's (DPCDynamicsCallback refuses an env without one)
+        self.termination_fn = termination_fn  # None: the callback reads the env's (and refuses an env without one)
         self.dynamics_callback: DPCDynamicsCallback | None = None
         if _init_setup_model:
             self._setup_model()
@@ -145,9 +149,6 @@ class SACDPC(SAC):
             if confounding is None:
                 raise ValueError("cannot read the proxy size from the env (no `confounding` attribute): pass proxy_dim")
             self.proxy_dim = int(confounding.proxy_dim)
-        termination_fn = self._env_attr("termination_fn")
-        if termination_fn is not None:
-            self.termination_fn = termination_fn
         self.env_task = self._env_attr("task") or self.env_task
         self.rollout_strategy = make_rollout_strategy(
             self.rollout_strategy_name, self.rollout_kwargs, rollout_schedule=self.rollout_schedule, task=self.env_task

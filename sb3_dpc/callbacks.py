@@ -179,8 +179,9 @@ class DPCDynamicsCallback(BaseCallback):
                 self.termination_fn = self.training_env.get_attr("termination_fn")[0]
             except AttributeError as error:
                 raise ValueError(
-                    "the training env has no `termination_fn` attribute: pass DPCDynamicsCallback(termination_fn=...), "
-                    "e.g. sb3_dpc.envs.termination.never for a task whose episodes only end by time-out"
+                    "the training env has no `termination_fn` attribute: pass SACDPC(termination_fn=...) or "
+                    "DPCDynamicsCallback(termination_fn=...), e.g. sb3_dpc.envs.termination.never for a task whose "
+                    "episodes only end by time-out"
                 ) from error
         self.rounds_per_epoch = max(self.epoch_length // self.model_train_freq, 1)
         round_size = self.rollout_strategy.max_stored_per_round(self.rollout_batch_size)

@@ -482,3 +482,18 @@ def test_an_env_without_a_termination_function_is_refused() -> None:
     agent = SACDPC("MlpPolicy", env, world_model="naive", seed=0, device="cpu", **TINY_AGENT)
     with pytest.raises(ValueError, match="no `termination_fn` attribute"):
         agent.learn(10)
+
+
+def test_a_termination_function_given_to_the_agent_serves_an_env_without_one() -> None:
+    env = make_vec_env(LINEAR_ENV_ID, n_envs=1, seed=0)
+    del env.envs[0].unwrapped.termination_fn
+    calls = []
+
+    def never_logged(obs, action, next_obs):
+        calls.append(len(obs))
+        return np.zeros(len(obs), dtype=bool)
+
+    agent = SACDPC("MlpPolicy", env, world_model="naive", seed=0, device="cpu", termination_fn=never_logged, **TINY_AGENT)
+    agent.learn(TINY_AGENT["learning_starts"] + 2 * TINY_AGENT["model_train_freq"])
+    assert agent.dynamics_callback.termination_fn is never_logged
+    assert calls, "the model rollouts never called the given termination function"

@@ -60,3 +60,26 @@ def test_checkpoint_callback_writes_whole_checkpoints_only(agent, tmp_path, monk
     with pytest.raises(OSError, match="disk full"):
         callback.on_step()
     assert sorted(os.listdir(tmp_path)) == expected  # no truncated rl_model_3_steps.zip for --load-last-checkpoint
+
+
+def test_a_checkpoints_model_lands_after_its_replay_buffer(agent, tmp_path, monkeypatch) -> None:
+    callback = AtomicCheckpointCallback(1, str(tmp_path), name_prefix="rl_model", save_replay_buffer=True)
+    moved = []
+    replace = os.replace
+    monkeypatch.setattr(os, "replace", lambda source, final: (moved.append(os.path.basename(final)), replace(source, final)))
+    agent.learn(1, callback=callback)
+    assert moved == ["rl_model_replay_buffer_1_steps.pkl", "rl_model_1_steps.zip"]
+
+
+def test_a_best_model_left_in_the_staging_folder_is_not_moved_into_place(agent, tmp_path) -> None:
+    eval_env = Monitor(gym.make("Pendulum-v1", max_episode_steps=20))
+    callback = AtomicEvalCallback(
+        eval_env, n_eval_episodes=1, eval_freq=1, log_path=str(tmp_path), best_model_save_path=str(tmp_path)
+    )
+    agent.learn(1, callback=callback)
+    best = (tmp_path / "best_model.zip").read_bytes()
+    (tmp_path / ".partial").mkdir()
+    (tmp_path / ".partial" / "best_model.zip").write_bytes(b"PK\x03")  # left by a process killed while it saved
+    callback.best_mean_reward = np.inf  # the next evaluation is not a new best: it saves nothing
+    callback.on_step()
+    assert (tmp_path / "best_model.zip").read_bytes() == best

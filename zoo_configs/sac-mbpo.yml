@@ -3,6 +3,8 @@
 # ../shared/REFERENCE.md). Policy updates use model data only (real_ratio 0, seed Algorithm 1).
 # Keys map 1:1 to SACDPC / SAC constructor arguments; n_timesteps, policy, env_kwargs, eval_freq and
 # eval_episodes are read by the runner.
+# rollout_schedule [e0, e1, k0, k1]: the horizon grows from k0 to k1 between epochs e0 and e1 (epoch_length env steps
+# each), counted from learning_starts as MBPO counts from the end of its initial exploration.
 default: &mbpo-defaults
   policy: MlpPolicy
   n_timesteps: 125000

@@ -21,7 +21,9 @@ BEST_MODEL = "best_model.zip"  # the name EvalCallback gives it
 def _staged_call(step: Callable[[], Any], staged: list[tuple[str, str]]) -> Any:
     """
     Run a callback step that writes to the staging names of ``staged`` (staging, final) pairs, then move what it wrote
-    into place; if the step raises, remove what it wrote instead (the final names keep their previous files).
+    into place, last staged first (a checkpoint's model, staged before its replay buffer and VecNormalize, lands last:
+    a kill between the moves never leaves a complete model without its companions); if the step raises, remove what it
+    wrote instead (the final names keep their previous files).
     """
     try:
         result = step()
@@ -29,7 +31,7 @@ def _staged_call(step: Callable[[], Any], staged: list[tuple[str, str]]) -> Any:
         for source, _ in staged:
             Path(source).unlink(missing_ok=True)
         raise
-    for source, final in staged:
+    for source, final in reversed(staged):
         if os.path.exists(source):
             os.replace(source, final)
     return result
@@ -89,8 +91,10 @@ class AtomicEvalCallback(EvalCallback):
             self.log_path = os.path.join(folder, f".{name}{PARTIAL}")
             staged.append((f"{self.log_path}.npz", f"{log_path}.npz"))
         if best_path is not None:
+            # an empty staging folder: a best model left there by a killed process is never moved into place
             self.best_model_save_path = os.path.join(best_path, PARTIAL)
-            os.makedirs(self.best_model_save_path, exist_ok=True)
+            shutil.rmtree(self.best_model_save_path, ignore_errors=True)
+            os.makedirs(self.best_model_save_path)
             staged.append((os.path.join(self.best_model_save_path, BEST_MODEL), os.path.join(best_path, BEST_MODEL)))
         try:
             return _staged_call(super()._on_step, staged)
