@@ -27,6 +27,7 @@ from matplotlib.figure import Figure
 
 from sb3_dpc.cli import positive_int
 from sb3_dpc.experiments import run_sweep, train_cells
+from sb3_dpc.experiments.grid import checkpoint_flags
 from sb3_dpc.experiments.report import write_report
 from sb3_dpc.hyperparams import allowed_keys
 from sb3_dpc.utils import atomic_write_json, atomic_write_text, parse_key_values
@@ -100,6 +101,9 @@ def main() -> int:
     parser.add_argument("--max-cells", type=positive_int, default=None, help="run at most N unfinished runs now")
     parser.add_argument("--out", default="results/policy")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument(
+        "--save-freq", type=positive_int, default=None, help="checkpoints every K env steps: interrupted runs continue"
+    )
     parser.add_argument("--report-only", action="store_true", help="rebuild the CSV / PNG / timing from summary.json")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
@@ -130,6 +134,7 @@ def main() -> int:
                 n_timesteps=args.n_timesteps,
                 eval_freq=args.eval_freq,
                 eval_episodes=args.eval_episodes,
+                run_flags=checkpoint_flags(args.save_freq),
                 threads=args.threads,
             )  # fmt: skip
         ]

@@ -9,13 +9,16 @@ from agents import tiny_sac
 from stable_baselines3 import SAC
 from terminal import run_in_terminal
 
+from sb3_dpc.algos import SACDPC
 from sb3_dpc.experiments import aggregate
-from sb3_dpc.experiments.cells import COMPLETE_FILE, Cell
-from sb3_dpc.experiments.grid import flow_value, model_error_cells, train_cells
+from sb3_dpc.experiments.cells import COMPLETE_FILE, Cell, execute_cell, resume_point, run_chain
+from sb3_dpc.experiments.grid import checkpoint_flags, flow_value, model_error_cells, train_cells
 from sb3_dpc.experiments.report import write_report
 from sb3_dpc.experiments.sweep import GRID_FILE, read_rows, run_sweep
+from sb3_dpc.experiments.sweep_cli import grid_cells, make_parser
 from sb3_dpc.experiments.sweep_cli import main as sweep_main
 from sb3_dpc.model_error import run_benchmark
+from sb3_dpc.zoo.callbacks import AtomicEvalCallback
 
 TINY = tiny_sac()
 TINY_MODEL_BASED = {
@@ -162,6 +165,17 @@ def test_vary_makes_a_grid_dimension() -> None:
         f"{LINEAR}-sac-seed0-gradient_steps=2", f"{LINEAR}-sac-seed1-gradient_steps=2",
     ]  # fmt: skip
     assert cells[2].spec["argv"][-4:] == ["-params", "gradient_steps:2", "--seed", "0"]
+
+
+def test_sweep_save_freq_checkpoints_every_run_with_its_replay_buffer() -> None:
+    args = make_parser().parse_args(["train", "--env", "Linear", "--algo", "sac", "--save-freq", "500", "--out", "x"])
+    (cell,) = grid_cells(args)
+    flags = cell.spec["argv"]
+    assert flags[flags.index("--save-freq") + 1] == "500" and "--save-replay-buffer" in flags
+    (plain,) = grid_cells(make_parser().parse_args(["train", "--env", "Linear", "--out", "x"]))
+    assert "--save-freq" not in plain.spec["argv"]
+    with pytest.raises(ValueError, match="--save-freq must be >= 1"):
+        checkpoint_flags(0)
 
 
 def test_model_error_cell_is_the_benchmark_at_one_seed(tmp_path) -> None:
@@ -393,3 +407,60 @@ def test_sweep_cli_exit_status_1_when_a_cell_failed(tmp_path, capsys, monkeypatc
     assert sweep_main(argv) == 1
     out = capsys.readouterr().out
     assert out.startswith("0 of 1 cells done") and f"failed: {LINEAR}-sac-seed0: FloatingPointError: the run diverged" in out
+
+
+def test_interrupted_cell_with_checkpoints_continues_from_its_latest(tmp_path, monkeypatch) -> None:
+    (cell,) = train_cells(
+        ["Linear"], ["sac-dpc"], [0], params=TINY, algo_params={"sac-dpc": TINY_MODEL_BASED}, preset="cpu",
+        n_timesteps=600, eval_freq=100, eval_episodes=1, run_flags=["--verbose", "0", *checkpoint_flags(100)],
+    )  # fmt: skip
+    evaluate = AtomicEvalCallback._on_step
+
+    def killed_after_500(self):
+        if self.num_timesteps > 550:
+            raise FloatingPointError("the machine went away")
+        return evaluate(self)
+
+    monkeypatch.setattr(AtomicEvalCallback, "_on_step", killed_after_500)
+    assert execute_cell(cell, tmp_path)["status"] == "failed"
+    monkeypatch.undo()
+    folder = tmp_path / "cells" / cell.cell_id
+    (first,) = run_chain(folder)
+    assert first.checkpoints() == [100, 200, 300, 400, 500]
+    # the replay buffers of the latest two checkpoints are kept, the older ones' agents only
+    assert sorted(path.name for path in first.path.glob("rl_model_replay_buffer_*")) == [
+        "rl_model_replay_buffer_400_steps.pkl", "rl_model_replay_buffer_500_steps.pkl"
+    ]  # fmt: skip
+    # a checkpoint whose evaluation at the same step was lost (killed in between) is passed over
+    evaluations = first.path / "evaluations.npz"
+    saved = evaluations.read_bytes()
+    data = dict(np.load(evaluations))
+    np.savez(evaluations, **{key: value[data["timesteps"] < 500] for key, value in data.items()})
+    assert resume_point(folder) == (first, 400)
+    evaluations.write_bytes(saved)
+    assert resume_point(folder) == (first, 500)
+
+    (row,) = run_sweep([cell], tmp_path, workers=1, progress=False)  # the same cell, run again
+    assert row["status"] == "done" and row["continued_from"] == 500 and row["run"].endswith(f"{LINEAR}_2")
+    assert f"done {cell.cell_id} (final deployed return" in (log := (tmp_path / "sweep.log").read_text())
+    assert "s, continued from step 500)" in log
+    assert row["timesteps"] == [100, 200, 300, 400, 500, 600]  # the first run's to 500, the continued run's after
+    assert "-i " in row["continued_with"][0] and "rl_model_500_steps.zip -n 100 " in row["continued_with"][0]
+    timing = row["timing"]
+    assert timing["n_timesteps"] == 600 and [(s["from"], s["to"]) for s in timing["segments"]] == [(0, 500), (500, 600)]
+    first_timing = json.loads((first.path / "rl_model_timing_500_steps.json").read_text())
+    assert timing["wall_seconds"] == pytest.approx(first_timing["wall_seconds"] + timing["segments"][1]["wall_seconds"])
+    second = run_chain(folder)[1]
+    second_timing = json.loads(second.timing_file.read_text())
+    assert first_timing["kstep_errors"] and all(entry["timesteps"] <= 500 for entry in first_timing["kstep_errors"])
+    assert timing["kstep_errors"] == first_timing["kstep_errors"] + second_timing["kstep_errors"]
+    assert timing["model_fits"] == first_timing["model_fits"] + second_timing["model_fits"]
+    # the continued run started from the checkpoint's agent and replay buffer, not empty ones: the checkpoint at 500
+    # holds 499 transitions (SB3's CheckpointCallback runs before the step's transition is stored), 100 more since
+    agent = SACDPC.load(second.model_file)
+    assert agent.num_timesteps == 600
+    agent.load_replay_buffer(second.replay_buffer_file)
+    assert agent.replay_buffer.size() == 499 + 100
+    # a finished cell is not continued again
+    assert run_sweep([cell], tmp_path, workers=1, progress=False)[0]["cell_seconds"] == row["cell_seconds"]
+    assert f"skip {cell.cell_id}" in (tmp_path / "sweep.log").read_text()

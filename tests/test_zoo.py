@@ -32,10 +32,10 @@ def _module(module: str, argv: list[str], cwd=None, **env: str) -> subprocess.Co
 
 @pytest.fixture(scope="module")
 def dpc_run(tmp_path_factory):
-    """A finished sac-dpc run on the analytic env, saved with its replay buffer."""
+    """A finished sac-dpc run on the analytic env (300 steps), saved with its replay buffer, a checkpoint at 200."""
     th.set_num_threads(1)
     tmp_path = tmp_path_factory.mktemp("dpc")
-    assert run.main([*_argv("Linear", "sac-dpc", tmp_path), "--save-replay-buffer"]) == 0
+    assert run.main([*_argv("Linear", "sac-dpc", tmp_path), "--save-replay-buffer", "--save-freq", "200"]) == 0
     return tmp_path / "logs" / "sac-dpc" / f"{LINEAR}_1"
 
 
@@ -57,6 +57,21 @@ def test_continue_training_with_the_saved_replay_buffer(dpc_run, tmp_path) -> No
     assert yaml.safe_load((folder / LINEAR / "args.yml").read_text())["trained_agent"].endswith(f"{LINEAR}.zip")
     agent, _ = run.load_run(folder, device="cpu")
     assert agent.num_timesteps == 500 and agent.gradient_steps == 2
+
+
+def test_continue_from_a_checkpoint_with_its_own_replay_buffer(dpc_run, tmp_path) -> None:
+    checkpoint = dpc_run / "rl_model_200_steps.zip"
+    assert (dpc_run / "rl_model_replay_buffer_200_steps.pkl").exists() and (dpc_run / "replay_buffer.pkl").exists()
+    saved = json.loads((dpc_run / "rl_model_timing_200_steps.json").read_text())
+    assert saved["n_timesteps"] == 200 and saved["model_fits"] >= 1 and 0 < saved["wall_seconds"]
+    result = _continue(checkpoint, tmp_path, "--save-replay-buffer")
+    assert result.returncode == 0, result.stderr
+    (folder,) = (tmp_path / "logs" / "sac-dpc").iterdir()
+    assert list(np.load(folder / "evaluations.npz")["timesteps"]) == [300, 400]
+    agent, _ = run.load_run(folder, device="cpu")
+    agent.load_replay_buffer(folder / "replay_buffer.pkl")
+    # the checkpoint's 199 transitions (taken before step 200's is stored) and 200 more, not the final buffer's 300
+    assert agent.num_timesteps == 400 and agent.replay_buffer.size() == 199 + 200
 
 
 def test_continue_training_without_a_replay_buffer_skips_fits_until_there_is_data(dpc_run, tmp_path) -> None:

@@ -5,7 +5,11 @@ command line, its RL Zoo run folder), a model-error cell one (task, confounding,
 
 A cell's folder ``<sweep>/cells/<cell_id>/`` holds ``cell.log`` (everything the cell printed), the run folders
 (``logs/<algo>/<env_id>_1/`` for a training cell) and, once the cell has finished, ``complete.json`` (its row). A
-folder without ``complete.json`` is an interrupted or failed cell: it is cleared and the cell runs again.
+folder without ``complete.json`` is an interrupted or failed cell: it is cleared and the cell runs again, except a
+training cell whose run saved checkpoints with their replay buffers (``--save-freq K --save-replay-buffer``): it
+continues from its latest complete checkpoint (``-i rl_model_<k>_steps.zip -n <the steps left>``, the RL Zoo's
+continued run, in ``logs/<algo>/<env_id>_2/``), and its row joins the runs' evaluations and timing at the
+checkpoints they continued from (:func:`resume_point`).
 """
 
 import contextlib
@@ -21,9 +25,9 @@ from typing import Any
 
 import numpy as np
 import torch as th
-import yaml
 
 from sb3_dpc.utils import atomic_write_json
+from sb3_dpc.zoo.layout import RunFolder, checkpoint_steps
 
 CELL_KINDS: tuple[str, ...] = ("train", "model_error")
 COMPLETE_FILE = "complete.json"
@@ -79,32 +83,143 @@ def train_command(cell: Cell, folder: Path) -> list[str]:
     return [*cell.spec["argv"], "-f", str(folder / RUN_LOG_FOLDER), "--threads", str(cell.threads)]
 
 
-def _run_training(cell: Cell, folder: Path) -> dict[str, Any]:
+def run_chain(folder: Path) -> list[RunFolder]:
+    """A training cell's run folders in the order they ran (``<env_id>_1``, then the runs that continued it)."""
+    runs = [RunFolder(path.parent.parent, path.parent.name) for path in (folder / RUN_LOG_FOLDER).glob("*/*/*/args.yml")]
+    return sorted(runs, key=lambda run: int(run.path.name.rsplit("_", 1)[1]))
+
+
+def _start_step(run: RunFolder) -> int:
+    """The env step a run started at: 0, or the checkpoint it continued (``-i rl_model_<k>_steps.zip``)."""
+    trained = run.read_args().get("trained_agent")
+    return 0 if trained is None else checkpoint_steps(trained) or 0
+
+
+def _usable_checkpoint(run: RunFolder) -> int | None:
+    """
+    The run's latest checkpoint a continuation can start from: the agent with its replay buffer, its timing and (with
+    ``normalize``) its VecNormalize statistics, and every evaluation up to its step in ``evaluations.npz``.
+    """
+    if not run.config_file.exists() or not run.checkpoints():  # killed before its first checkpoint
+        return None
+    config, start = run.read_config(), _start_step(run)
+    every = max(config["eval_freq"] // config["n_envs"], 1) * config["n_envs"] if config["eval_freq"] > 0 else 0
+    evaluations = run.path / "evaluations.npz"
+    evaluated = int(np.load(evaluations)["timesteps"].max()) if evaluations.exists() else -1
+    for steps in reversed(run.checkpoints()):
+        replay_buffer, vecnormalize = run.companion_files(run.checkpoint_file(steps))
+        files = [run.checkpoint_file(steps), replay_buffer, run.checkpoint_file(steps, "timing_", "json")]
+        files += [vecnormalize] if config.get("normalize") else []
+        last_evaluation = (steps // every) * every if every else 0  # the last evaluation due at or before the checkpoint
+        evaluations_kept = last_evaluation <= start or evaluated >= last_evaluation
+        if steps > start and evaluations_kept and all(path.exists() for path in files):
+            return steps
+    return None
+
+
+def resume_point(folder: Path) -> tuple[RunFolder, int] | None:
+    """
+    Where an interrupted training cell continues: the latest run of its chain with a usable checkpoint and that
+    checkpoint's step; the runs after it (interrupted before any checkpoint of their own) are removed. ``None`` when
+    no run has one (the cell starts again).
+    """
+    runs = run_chain(folder)
+    for index in reversed(range(len(runs))):
+        steps = _usable_checkpoint(runs[index])
+        if steps is not None:
+            for later in runs[index + 1 :]:
+                shutil.rmtree(later.path)
+            return runs[index], steps
+    return None
+
+
+#: the ``python -m sb3_dpc.run`` flags a continued run takes over from the cell's argv (the rest is the saved run's)
+CONTINUED_FLAGS: dict[str, str] = {
+    "seed": "--seed", "save_freq": "--save-freq", "verbose": "--verbose", "log_interval": "--log-interval",
+    "n_eval_envs": "--n-eval-envs", "vec_env": "--vec-env", "device": "--device",
+}  # fmt: skip
+
+
+def continue_command(cell: Cell, folder: Path, run: RunFolder, steps: int) -> list[str]:
+    """The ``python -m sb3_dpc.run`` arguments that continue ``run`` from its checkpoint at ``steps`` to the cell's
+    planned env steps."""
+    from sb3_dpc.run import make_parser
+
+    parser = make_parser()
+    given = parser.parse_args(cell.spec["argv"])
+    planned = _start_step(run) + run.read_config()["n_timesteps"]
+    argv = ["-i", str(run.checkpoint_file(steps)), "-n", str(planned - steps), "--save-replay-buffer"]
+    for dest, flag in CONTINUED_FLAGS.items():
+        if getattr(given, dest) != parser.get_default(dest) or dest == "seed":
+            argv += [flag, str(getattr(given, dest))]
+    if not given.progress:
+        argv.append("--no-progress")
+    return [*argv, "-f", str(folder / RUN_LOG_FOLDER), "--threads", str(cell.threads)]
+
+
+def _run_training(cell: Cell, folder: Path, resume: tuple[RunFolder, int] | None = None) -> dict[str, Any]:
     from sb3_dpc import run  # the run machinery, imported where the cell runs
 
-    argv = train_command(cell, folder)
+    argv = train_command(cell, folder) if resume is None else continue_command(cell, folder, *resume)
     try:
         status = run.main(argv)
     except SystemExit as exit_:  # bad input: the parser printed its one-line error to the log
         status = exit_.code if isinstance(exit_.code, int) else 1
     if status != 0:
         raise RuntimeError(f"python -m sb3_dpc.run exited with status {status}: {_last_line(folder / LOG_FILE)}")
-    (run_path,) = (path.parent.parent for path in (folder / RUN_LOG_FOLDER).glob("*/*/*/args.yml"))
-    timing = json.loads((run_path / "timing.json").read_text())
-    planned = yaml.safe_load(next(run_path.glob("*/config.yml")).read_text())["n_timesteps"]
+    runs = run_chain(folder)
+    timing = json.loads(runs[-1].timing_file.read_text())
+    planned = runs[-1].read_config()["n_timesteps"]
     if timing["n_timesteps"] < planned:  # Ctrl-C inside the run: the run saved its agent, the cell is not finished
-        raise KeyboardInterrupt(f"{run_path} stopped at {timing['n_timesteps']} of {planned} steps")
+        raise KeyboardInterrupt(f"{runs[-1].path} stopped at {timing['n_timesteps']} of {planned} steps")
     result: dict[str, Any] = {
-        "run": str(run_path.relative_to(folder.parent.parent)),
-        "command": "python -m sb3_dpc.run " + shlex.join(argv),
+        "run": str(runs[-1].path.relative_to(folder.parent.parent)),
+        "command": "python -m sb3_dpc.run " + shlex.join(train_command(cell, folder)),
     }
-    evaluations_file = run_path / "evaluations.npz"
-    if evaluations_file.exists():
-        evaluations = np.load(evaluations_file)
-        returns = evaluations["results"].mean(axis=1)
-        result["timesteps"] = [int(step) for step in evaluations["timesteps"]]
-        result["deployed_return"] = [float(value) for value in returns]
-        result["final_deployed_return"] = float(returns[-1])
+    if len(runs) > 1:
+        result["continued_with"] = [run.command_file.read_text().strip() for run in runs[1:]]
+    result.update(_chain_results(runs, timing))
+    return result
+
+
+#: timing entries that add up over the runs of a chain
+_ADDED_TIMING = ("wall_seconds", "n_timesteps", "model_fit_seconds", "rollout_seconds", "rollout_transitions",
+                 "model_fits", "skipped_fits")  # fmt: skip
+
+
+def _chain_results(runs: list[RunFolder], last_timing: dict[str, Any]) -> dict[str, Any]:
+    """
+    The evaluations and the timing of a chain of runs: each run's up to the checkpoint the next one continued from
+    (its ``rl_model_timing_<k>_steps.json`` there), the last run's whole (its ``timing.json``); one run: its own.
+    """
+    starts = [_start_step(run) for run in runs]
+    timings = [
+        json.loads(run.checkpoint_file(end, "timing_", "json").read_text()) for run, end in zip(runs, starts[1:], strict=False)
+    ]
+    timings.append(last_timing)
+    steps: list[int] = []
+    returns: list[float] = []
+    for run, start, end in zip(runs, starts, [*starts[1:], None], strict=True):
+        evaluations_file = run.path / "evaluations.npz"
+        if evaluations_file.exists():
+            evaluations = np.load(evaluations_file)
+            for step, value in zip(evaluations["timesteps"], evaluations["results"].mean(axis=1), strict=True):
+                if start < step and (end is None or step <= end):
+                    steps.append(int(step))
+                    returns.append(float(value))
+    result: dict[str, Any] = {}
+    if steps:
+        result.update(timesteps=steps, deployed_return=returns, final_deployed_return=returns[-1])
+    if len(runs) == 1:
+        result["timing"] = last_timing
+        return result
+    timing: dict[str, Any] = {key: sum(t[key] for t in timings) for key in _ADDED_TIMING if key in last_timing}
+    if "kstep_errors" in last_timing:
+        timing["kstep_errors"] = [entry for t in timings for entry in t["kstep_errors"]]
+    timing["segments"] = [
+        {"run": run.path.name, "from": start, "to": start + t["n_timesteps"], "wall_seconds": t["wall_seconds"]}
+        for run, start, t in zip(runs, starts, timings, strict=True)
+    ]
     result["timing"] = timing
     return result
 
@@ -132,9 +247,10 @@ def execute_cell(cell: Cell, sweep_folder: str | os.PathLike[str], attempt: int 
     :param attempt: which attempt at the cell this is (1 for the first), written into the row
     """
     folder = cell_folder(sweep_folder, cell.cell_id)
-    if folder.exists():
-        shutil.rmtree(folder)
-    folder.mkdir(parents=True)
+    resume = resume_point(folder) if cell.kind == "train" and folder.exists() else None
+    if resume is None:
+        shutil.rmtree(folder, ignore_errors=True)
+        folder.mkdir(parents=True)
     th.set_num_threads(cell.threads)
     row: dict[str, Any] = {
         "cell": cell.cell_id,
@@ -145,9 +261,14 @@ def execute_cell(cell: Cell, sweep_folder: str | os.PathLike[str], attempt: int 
         "attempt": attempt,
     }
     start = time.perf_counter()
-    with open(folder / LOG_FILE, "w", buffering=1) as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+    if resume is not None:
+        row["continued_from"] = resume[1]
+    mode = "w" if resume is None else "a"  # a continued cell keeps the log of its earlier attempts
+    with open(folder / LOG_FILE, mode, buffering=1) as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+        if resume is not None:
+            print(f"continuing {resume[0].path.name} from its checkpoint at {resume[1]} env steps (attempt {attempt})")
         try:
-            result = _run_training(cell, folder) if cell.kind == "train" else _run_model_error(cell)
+            result = _run_training(cell, folder, resume) if cell.kind == "train" else _run_model_error(cell)
         except Exception as error:  # reported in the row; the sweep carries on with the other cells
             traceback.print_exc(file=log)
             row.update(status="failed", error=f"{type(error).__name__}: {error}")

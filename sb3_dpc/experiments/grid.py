@@ -44,6 +44,20 @@ def _variant_name(params: dict[str, Any], env_kwargs: dict[str, Any]) -> str:
     return re.sub(r"[^A-Za-z0-9_.,=+-]", "", ",".join(parts))
 
 
+def checkpoint_flags(save_freq: int | None) -> list[str]:
+    """
+    The run flags of a grid whose interrupted training cells continue from their latest checkpoint (every
+    ``save_freq`` env steps, with the replay buffer) instead of starting again; [] for ``None``.
+
+    :raises ValueError: ``save_freq`` < 1
+    """
+    if save_freq is None:
+        return []
+    if save_freq < 1:
+        raise ValueError(f"--save-freq must be >= 1 (env steps between checkpoints), got {save_freq}")
+    return ["--save-freq", str(save_freq), "--save-replay-buffer"]
+
+
 def train_cells(
     envs: Sequence[str],
     algos: Sequence[str],

@@ -9,8 +9,9 @@ Run a grid of cells (:mod:`sb3_dpc.experiments.cells`) as Ray tasks, one CPU eac
 
 Embedded local Ray by default (``ray.init(num_cpus=workers)``); ``address`` joins a running Ray cluster (the
 folder must then be on a filesystem every node sees); ``workers=1`` runs the cells one after the other in this
-process, without Ray. Re-running a sweep skips its finished cells and restarts the others; ``retries`` re-runs a
-failed cell that many more times.
+process, without Ray. Re-running a sweep skips its finished cells and restarts the others (a training cell with
+checkpoints continues from its latest, see :mod:`sb3_dpc.experiments.cells`); ``retries`` re-runs a failed cell that
+many more times.
 """
 
 import json
@@ -126,7 +127,8 @@ class SweepProgress:
         if row["status"] == "done":
             self.done += 1
             result = f"final deployed return {row['final_deployed_return']:.2f}, " if "final_deployed_return" in row else ""
-            text = f"done {row['cell']} ({result}{row.get('cell_seconds', 0.0):.1f} s)"
+            continued = f", continued from step {row['continued_from']}" if "continued_from" in row else ""
+            text = f"done {row['cell']} ({result}{row.get('cell_seconds', 0.0):.1f} s{continued})"
         elif final:
             self.failed += 1
             text = f"FAILED {row['cell']}: {row['error']}"

@@ -21,7 +21,7 @@ from sb3_dpc.algos import ALGOS
 from sb3_dpc.cli import OneLineArgumentParser, positive_int
 from sb3_dpc.envs.confounding import CONFOUNDING_STRUCTURES
 from sb3_dpc.experiments.cells import Cell
-from sb3_dpc.experiments.grid import model_error_cells, train_cells
+from sb3_dpc.experiments.grid import checkpoint_flags, model_error_cells, train_cells
 from sb3_dpc.experiments.sweep import run_sweep
 from sb3_dpc.hyperparams import PRESETS
 from sb3_dpc.model_error import add_benchmark_arguments, benchmark_kwargs
@@ -64,6 +64,11 @@ def make_parser() -> argparse.ArgumentParser:
     train.add_argument("--vary-env-kwargs", nargs="*", default=[], help="key:[v1, v2, ...]: a grid dimension of env kwargs")
     train.add_argument("--verbose", type=int, default=None, choices=[0, 1, 2], help="--verbose of every run")
     train.add_argument("--threads", type=positive_int, default=1, help="torch threads per cell")
+    train.add_argument(
+        "--save-freq", type=positive_int, default=None, metavar="K",
+        help="checkpoint every run each K env steps with its replay buffer: an interrupted run continues from its latest "
+        "checkpoint (default: none, an interrupted run starts again)",
+    )  # fmt: skip
     model_error = commands.add_parser(
         "model-error", parents=[options], help="task × confounding × seed cells of python -m sb3_dpc.model_error"
     )
@@ -84,7 +89,8 @@ def grid_cells(args: argparse.Namespace) -> list[Cell]:
             vary_params=parse_key_values(args.vary, "--vary"),
             vary_env_kwargs=parse_key_values(args.vary_env_kwargs, "--vary-env-kwargs"), preset=args.preset,
             conf=args.conf, n_timesteps=args.n_timesteps, eval_freq=args.eval_freq, eval_episodes=args.eval_episodes,
-            run_flags=[] if args.verbose is None else ["--verbose", str(args.verbose)], threads=args.threads,
+            run_flags=([] if args.verbose is None else ["--verbose", str(args.verbose)]) + checkpoint_flags(args.save_freq),
+            threads=args.threads,
         )  # fmt: skip
     for structure in args.confounding:
         if structure not in CONFOUNDING_STRUCTURES:

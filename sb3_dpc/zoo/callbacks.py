@@ -5,8 +5,10 @@ it saves (a sweep's time limit, Ctrl-C twice, a lost node) keeps the previous co
 a name that ``--load-last-checkpoint`` would pick. SB3's and the zoo's callbacks write straight to the final name.
 """
 
+import json
 import os
 import shutil
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -56,15 +58,59 @@ class AtomicSaveVecNormalizeCallback(SaveVecNormalizeCallback):
 
 
 class AtomicCheckpointCallback(CheckpointCallback):
-    """SB3's ``CheckpointCallback`` whose checkpoints (agent, replay buffer, VecNormalize) are written atomically."""
+    """
+    SB3's ``CheckpointCallback`` whose checkpoints (agent, replay buffer, VecNormalize) are written atomically, each
+    with ``rl_model_timing_<k>_steps.json`` when ``timing_fn`` is given: the wall seconds and env steps of this
+    ``learn`` call up to the checkpoint and ``timing_fn(agent)`` (what ``timing.json`` would say had the run ended
+    there; a run continued from the checkpoint adds its own). Replay buffers are kept for the latest
+    ``keep_replay_buffers`` checkpoints only (each holds the whole buffer: tens of MB on MuJoCo); older checkpoints
+    keep their agent.
+
+    :param timing_fn: the agent's further timing entries (e.g. the world model's fit seconds and in-run errors)
+    :param keep_replay_buffers: replay buffers kept (the latest checkpoints'); ``None``: all
+    :param kwargs: ``CheckpointCallback``'s
+    """
+
+    def __init__(
+        self,
+        *args: Any,
+        timing_fn: Callable[[Any], dict[str, Any]] | None = None,
+        keep_replay_buffers: int | None = 2,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(*args, **kwargs)
+        if keep_replay_buffers is not None and keep_replay_buffers < 1:
+            raise ValueError(f"keep_replay_buffers must be >= 1 or None (all), got {keep_replay_buffers}")
+        self.timing_fn = timing_fn
+        self.keep_replay_buffers = keep_replay_buffers
 
     def _init_callback(self) -> None:
         super()._init_callback()
         self._staged: list[tuple[str, str]] = []
 
+    def _on_training_start(self) -> None:
+        self._start, self._start_steps = time.perf_counter(), self.num_timesteps
+
     def _on_step(self) -> bool:
         self._staged.clear()
-        return _staged_call(super()._on_step, self._staged)
+        result = _staged_call(self._checkpoint_step, self._staged)
+        if self.save_replay_buffer and self.keep_replay_buffers is not None and self.n_calls % self.save_freq == 0:
+            buffers = sorted(
+                Path(self.save_path).glob(f"{self.name_prefix}_replay_buffer_*_steps.pkl"),
+                key=lambda path: int(path.name.rsplit("_", 2)[1]),
+            )
+            for old in buffers[: -self.keep_replay_buffers]:
+                old.unlink()
+        return result
+
+    def _checkpoint_step(self) -> bool:
+        result = super()._on_step()
+        if self.timing_fn is not None and self.n_calls % self.save_freq == 0:
+            timing = {"wall_seconds": time.perf_counter() - self._start, "n_timesteps": self.num_timesteps - self._start_steps}
+            timing.update(self.timing_fn(self.model))
+            # staged after the agent: moved into place before it
+            Path(self._checkpoint_path("timing_", extension="json")).write_text(json.dumps(timing, indent=1) + "\n")
+        return result
 
     def _checkpoint_path(self, checkpoint_type: str = "", extension: str = "") -> str:
         final = super()._checkpoint_path(checkpoint_type, extension)

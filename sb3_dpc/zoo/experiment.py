@@ -27,7 +27,7 @@ from sb3_dpc.zoo.agents import build_agent, load_agent, load_replay_buffer
 from sb3_dpc.zoo.callbacks import AtomicCheckpointCallback, AtomicEvalCallback, AtomicSaveVecNormalizeCallback, atomic_save
 from sb3_dpc.zoo.deployment import open_run
 from sb3_dpc.zoo.envs import check_confounded_env, check_env_kwargs, make_envs, train_env_kwargs
-from sb3_dpc.zoo.layout import RunFolder, next_run_folder, tb_log_name
+from sb3_dpc.zoo.layout import CHECKPOINT_PREFIX, RunFolder, next_run_folder, tb_log_name
 from sb3_dpc.zoo.progress import progress_callback
 
 DEFAULT_ENV, DEFAULT_ALGO = "Hopper", "sac-dpc"
@@ -149,6 +149,7 @@ def _callbacks(
     resolved: dict[str, Any],
     n_eval_episodes: int,
     save_freq: int,
+    save_replay_buffer: bool,
     progress: bool,
     verbose: int,
 ) -> list[BaseCallback]:
@@ -156,7 +157,15 @@ def _callbacks(
     callbacks: list[BaseCallback] = [progress_callback()] if progress else []
     if save_freq > 0:
         callbacks.append(
-            AtomicCheckpointCallback(max(save_freq // n_envs, 1), str(run.path), name_prefix="rl_model", verbose=verbose)
+            AtomicCheckpointCallback(
+                max(save_freq // n_envs, 1),
+                str(run.path),
+                name_prefix=CHECKPOINT_PREFIX,
+                save_replay_buffer=save_replay_buffer,
+                save_vecnormalize=True,
+                timing_fn=world_model_timing,
+                verbose=verbose,
+            )
         )
     if resolved["eval_freq"] > 0:
         on_best = (
@@ -185,11 +194,22 @@ def _save(agent: SAC, run: RunFolder, resolved: dict[str, Any], save_replay_buff
         atomic_save(agent.get_vec_normalize_env().save, run.vecnormalize_file)
     if isinstance(agent, SACDPC):
         agent.world_model.save(run.world_model_file)
-        callback = agent.dynamics_callback
-        timing.update(model_fit_seconds=callback.total_fit_seconds, rollout_seconds=callback.total_rollout_seconds)
-        timing.update(rollout_transitions=callback.total_rollout_transitions, model_fits=callback.n_fits)
-        timing.update(skipped_fits=callback.n_skipped_fits, kstep_errors=callback.kstep_errors)
-    atomic_write_json(run.timing_file, timing)
+    atomic_write_json(run.timing_file, {**timing, **world_model_timing(agent)})
+
+
+def world_model_timing(agent: SAC) -> dict[str, Any]:
+    """A model-based agent's ``timing.json`` entries of its current ``learn`` call ({} for a model-free one)."""
+    if not isinstance(agent, SACDPC):
+        return {}
+    callback = agent.dynamics_callback
+    return {
+        "model_fit_seconds": callback.total_fit_seconds,
+        "rollout_seconds": callback.total_rollout_seconds,
+        "rollout_transitions": callback.total_rollout_transitions,
+        "model_fits": callback.n_fits,
+        "skipped_fits": callback.n_skipped_fits,
+        "kstep_errors": list(callback.kstep_errors),
+    }
 
 
 def _new_dirs(root: str | None, before: set[str]) -> list[str]:
@@ -283,7 +303,9 @@ def train(
             run, trained, trained_zip, algo, env_id, resolved, seed, device, tb_root, verbose, vec_env, n_eval_envs
         )
         start_steps = agent.num_timesteps
-        callbacks = _callbacks(run, eval_env, resolved, resolved["eval_episodes"], save_freq, progress, verbose)
+        callbacks = _callbacks(
+            run, eval_env, resolved, resolved["eval_episodes"], save_freq, save_replay_buffer, progress, verbose
+        )
         learn_kwargs = {} if log_interval == -1 else {"log_interval": log_interval if log_interval > 0 else None}
         start = time.perf_counter()
         try:
@@ -325,7 +347,12 @@ def _make_agent(
     n_eval_envs: int,
 ) -> tuple[SAC, Any]:
     env_kwargs = train_env_kwargs(algo, resolved["env_kwargs"])
-    vecnormalize = trained.vecnormalize_file if trained is not None and trained.vecnormalize_file.exists() else None
+    vecnormalize = replay_buffer = None
+    if trained is not None:
+        replay_buffer, vecnormalize = trained.companion_files(trained_zip)
+        if resolved.get("normalize") and not vecnormalize.exists():
+            raise ValueError(f"{trained_zip} was trained with normalize; its VecNormalize file {vecnormalize} is missing")
+        vecnormalize = vecnormalize if vecnormalize.exists() else None
     wrappers = {
         "normalize": resolved.get("normalize"),
         "vecnormalize_path": vecnormalize,
@@ -343,11 +370,8 @@ def _make_agent(
     agent = load_agent(
         trained_zip, algo, env=train_env, device=device, seed=seed, tensorboard_log=tb_root, verbose=verbose, **overrides
     )
-    if trained.replay_buffer_file.exists():
-        load_replay_buffer(agent, trained.replay_buffer_file)
+    if replay_buffer.exists():
+        load_replay_buffer(agent, replay_buffer)
     elif verbose >= 1:
-        print(
-            f"no {trained.replay_buffer_file.name} in {trained.path} (train with --save-replay-buffer): "
-            "the replay buffer starts empty"
-        )
+        print(f"no {replay_buffer.name} in {trained.path} (train with --save-replay-buffer): the replay buffer starts empty")
     return agent, eval_env

@@ -6,7 +6,9 @@ The RL Zoo's run-folder layout, so that rl_zoo3's loaders and plotting scripts r
         best_model.zip          the best agent of the deployment-env evaluations
         evaluations.npz         EvalCallback's evaluations (deployment env, kappa = 0)
         <rank>.monitor.csv      Monitor files of the training envs
-        rl_model_<k>_steps.zip  checkpoints (--save-freq)
+        rl_model_<k>_steps.zip  checkpoints (--save-freq), each with (--save-replay-buffer)
+                                rl_model_replay_buffer_<k>_steps.pkl, and rl_model_timing_<k>_steps.json
+                                (timing.json up to step k) and rl_model_vecnormalize_<k>_steps.pkl (normalize)
         replay_buffer.pkl       the real replay buffer (--save-replay-buffer)
         world_model.pt          the world model alone (model-based algos)
         timing.json             wall time and its split
@@ -22,6 +24,7 @@ keeps the previous complete version of each.
 """
 
 import os
+import re
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -33,6 +36,14 @@ VECNORMALIZE_FILE = "vecnormalize.pkl"
 WORLD_MODEL_FILE = "world_model.pt"
 TIMING_FILE = "timing.json"
 BEST_MODEL_FILE = "best_model.zip"
+CHECKPOINT_PREFIX = "rl_model"  # CheckpointCallback's name_prefix
+_CHECKPOINT = re.compile(rf"{CHECKPOINT_PREFIX}_(\d+)_steps\.zip")
+
+
+def checkpoint_steps(agent_zip: str | os.PathLike[str]) -> int | None:
+    """The env step of a checkpoint ``rl_model_<k>_steps.zip`` (k), ``None`` for any other agent zip."""
+    match = _CHECKPOINT.fullmatch(Path(agent_zip).name)
+    return None if match is None else int(match.group(1))
 
 
 def tb_log_name(algo: str) -> str:
@@ -92,6 +103,25 @@ class RunFolder(NamedTuple):
     @property
     def timing_file(self) -> Path:
         return self.path / TIMING_FILE
+
+    def checkpoint_file(self, steps: int, kind: str = "", extension: str = "zip") -> Path:
+        """A checkpoint's file: the agent (``kind`` ""), ``replay_buffer_``, ``vecnormalize_`` or ``timing_``."""
+        return self.path / f"{CHECKPOINT_PREFIX}_{kind}{steps}_steps.{extension}"
+
+    def checkpoints(self) -> list[int]:
+        """The env steps of the run's checkpoints, in order."""
+        return sorted(k for k in map(checkpoint_steps, self.path.glob(f"{CHECKPOINT_PREFIX}_*_steps.zip")) if k is not None)
+
+    def companion_files(self, agent_zip: str | os.PathLike[str]) -> tuple[Path, Path]:
+        """
+        The replay buffer and the VecNormalize statistics saved with an agent zip: a checkpoint's own
+        (``rl_model_replay_buffer_<k>_steps.pkl``, ``rl_model_vecnormalize_<k>_steps.pkl``), the run's
+        ``replay_buffer.pkl`` and ``vecnormalize.pkl`` for any other zip.
+        """
+        steps = checkpoint_steps(agent_zip)
+        if steps is None:
+            return self.replay_buffer_file, self.vecnormalize_file
+        return self.checkpoint_file(steps, "replay_buffer_", "pkl"), self.checkpoint_file(steps, "vecnormalize_", "pkl")
 
     def read_args(self) -> dict[str, Any]:
         """The run's command-line arguments (``args.yml``)."""
