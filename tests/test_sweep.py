@@ -412,16 +412,16 @@ def test_sweep_cli_exit_status_1_when_a_cell_failed(tmp_path, capsys, monkeypatc
 def test_interrupted_cell_with_checkpoints_continues_from_its_latest(tmp_path, monkeypatch) -> None:
     (cell,) = train_cells(
         ["Linear"], ["sac-dpc"], [0], params=TINY, algo_params={"sac-dpc": TINY_MODEL_BASED}, preset="cpu",
-        n_timesteps=600, eval_freq=100, eval_episodes=1, run_flags=["--verbose", "0", *checkpoint_flags(100)],
+        n_timesteps=600, eval_freq=200, eval_episodes=1, run_flags=["--verbose", "0", *checkpoint_flags(100)],
     )  # fmt: skip
     evaluate = AtomicEvalCallback._on_step
 
-    def killed_after_500(self):
+    def killed_after_550(self):
         if self.num_timesteps > 550:
             raise FloatingPointError("the machine went away")
         return evaluate(self)
 
-    monkeypatch.setattr(AtomicEvalCallback, "_on_step", killed_after_500)
+    monkeypatch.setattr(AtomicEvalCallback, "_on_step", killed_after_550)
     assert execute_cell(cell, tmp_path)["status"] == "failed"
     monkeypatch.undo()
     folder = tmp_path / "cells" / cell.cell_id
@@ -431,26 +431,38 @@ def test_interrupted_cell_with_checkpoints_continues_from_its_latest(tmp_path, m
     assert sorted(path.name for path in first.path.glob("rl_model_replay_buffer_*")) == [
         "rl_model_replay_buffer_400_steps.pkl", "rl_model_replay_buffer_500_steps.pkl"
     ]  # fmt: skip
-    # a checkpoint whose evaluation at the same step was lost (killed in between) is passed over
+    assert resume_point(folder) == (first, 500)
+    # a checkpoint whose last evaluation due (400) is missing is passed over: here no earlier one keeps its buffer
     evaluations = first.path / "evaluations.npz"
     saved = evaluations.read_bytes()
     data = dict(np.load(evaluations))
-    np.savez(evaluations, **{key: value[data["timesteps"] < 500] for key, value in data.items()})
-    assert resume_point(folder) == (first, 400)
+    assert list(data["timesteps"]) == [200, 400]
+    np.savez(evaluations, **{key: value[data["timesteps"] < 400] for key, value in data.items()})
+    assert resume_point(folder) is None
     evaluations.write_bytes(saved)
-    assert resume_point(folder) == (first, 500)
+    # a checkpoint that does not load (a crash mid-write) is set aside, and the next attempt goes back further
+    checkpoint = first.checkpoint_file(500)
+    agent_bytes = checkpoint.read_bytes()
+    checkpoint.write_bytes(b"not a zip")
+    failed = execute_cell(cell, tmp_path)
+    assert failed["status"] == "failed" and "rl_model_500_steps.zip.unloadable" in failed["error"]
+    assert resume_point(folder) == (first, 400)
+    checkpoint.with_name(checkpoint.name + ".unloadable").unlink()
+    checkpoint.write_bytes(agent_bytes)
 
     (row,) = run_sweep([cell], tmp_path, workers=1, progress=False)  # the same cell, run again
     assert row["status"] == "done" and row["continued_from"] == 500 and row["run"].endswith(f"{LINEAR}_2")
     assert f"done {cell.cell_id} (final deployed return" in (log := (tmp_path / "sweep.log").read_text())
     assert "s, continued from step 500)" in log
-    assert row["timesteps"] == [100, 200, 300, 400, 500, 600]  # the first run's to 500, the continued run's after
+    # the first run's evaluations to 500, then the continued run's at the steps an uninterrupted run evaluates
+    assert row["timesteps"] == [200, 400, 600]
     assert "-i " in row["continued_with"][0] and "rl_model_500_steps.zip -n 100 " in row["continued_with"][0]
     timing = row["timing"]
     assert timing["n_timesteps"] == 600 and [(s["from"], s["to"]) for s in timing["segments"]] == [(0, 500), (500, 600)]
     first_timing = json.loads((first.path / "rl_model_timing_500_steps.json").read_text())
     assert timing["wall_seconds"] == pytest.approx(first_timing["wall_seconds"] + timing["segments"][1]["wall_seconds"])
     second = run_chain(folder)[1]
+    assert second.checkpoints() == [600]  # at the multiples of the frequency, as the first run's
     second_timing = json.loads(second.timing_file.read_text())
     assert first_timing["kstep_errors"] and all(entry["timesteps"] <= 500 for entry in first_timing["kstep_errors"])
     assert timing["kstep_errors"] == first_timing["kstep_errors"] + second_timing["kstep_errors"]
@@ -461,6 +473,11 @@ def test_interrupted_cell_with_checkpoints_continues_from_its_latest(tmp_path, m
     assert agent.num_timesteps == 600
     agent.load_replay_buffer(second.replay_buffer_file)
     assert agent.replay_buffer.size() == 499 + 100
+    # stopped after its run finished but before its row was written: the row is built, nothing trains again
+    (folder / COMPLETE_FILE).unlink()
+    (again,) = run_sweep([cell], tmp_path, workers=1, progress=False)
+    assert again["continued_from"] == 600 and again["timesteps"] == row["timesteps"] and again["timing"] == timing
+    assert [run.path.name for run in run_chain(folder)] == [f"{LINEAR}_1", f"{LINEAR}_2"]
     # a finished cell is not continued again
-    assert run_sweep([cell], tmp_path, workers=1, progress=False)[0]["cell_seconds"] == row["cell_seconds"]
+    assert run_sweep([cell], tmp_path, workers=1, progress=False)[0]["cell_seconds"] == again["cell_seconds"]
     assert f"skip {cell.cell_id}" in (tmp_path / "sweep.log").read_text()

@@ -95,14 +95,27 @@ def _start_step(run: RunFolder) -> int:
     return 0 if trained is None else checkpoint_steps(trained) or 0
 
 
+def _planned_end(run: RunFolder) -> int:
+    """The env step a run was to end at (its start and its ``n_timesteps``)."""
+    return _start_step(run) + run.read_config()["n_timesteps"]
+
+
+def _finished(run: RunFolder) -> bool:
+    """Whether the run trained all its steps and saved (``timing.json`` is written last, also by a Ctrl-C'd run)."""
+    if not run.timing_file.exists():
+        return False
+    return json.loads(run.timing_file.read_text())["n_timesteps"] >= run.read_config()["n_timesteps"]
+
+
 def _usable_checkpoint(run: RunFolder) -> int | None:
     """
-    The run's latest checkpoint a continuation can start from: the agent with its replay buffer, its timing and (with
-    ``normalize``) its VecNormalize statistics, and every evaluation up to its step in ``evaluations.npz``.
+    The run's latest checkpoint a continuation can start from: before the run's last step, the agent with its replay
+    buffer, its timing and (with ``normalize``) its VecNormalize statistics, and every evaluation up to its step in
+    ``evaluations.npz`` (evaluations and checkpoints fall on multiples of their frequencies, continued runs too).
     """
     if not run.config_file.exists() or not run.checkpoints():  # killed before its first checkpoint
         return None
-    config, start = run.read_config(), _start_step(run)
+    config, start, end = run.read_config(), _start_step(run), _planned_end(run)
     every = max(config["eval_freq"] // config["n_envs"], 1) * config["n_envs"] if config["eval_freq"] > 0 else 0
     evaluations = run.path / "evaluations.npz"
     evaluated = int(np.load(evaluations)["timesteps"].max()) if evaluations.exists() else -1
@@ -112,7 +125,7 @@ def _usable_checkpoint(run: RunFolder) -> int | None:
         files += [vecnormalize] if config.get("normalize") else []
         last_evaluation = (steps // every) * every if every else 0  # the last evaluation due at or before the checkpoint
         evaluations_kept = last_evaluation <= start or evaluated >= last_evaluation
-        if steps > start and evaluations_kept and all(path.exists() for path in files):
+        if start < steps < end and evaluations_kept and all(path.exists() for path in files):
             return steps
     return None
 
@@ -120,10 +133,13 @@ def _usable_checkpoint(run: RunFolder) -> int | None:
 def resume_point(folder: Path) -> tuple[RunFolder, int] | None:
     """
     Where an interrupted training cell continues: the latest run of its chain with a usable checkpoint and that
-    checkpoint's step; the runs after it (interrupted before any checkpoint of their own) are removed. ``None`` when
-    no run has one (the cell starts again).
+    checkpoint's step; the runs after it (interrupted before any checkpoint of their own) are removed. A chain whose
+    last run finished (the cell was stopped before writing its row) gives that run and its last step: nothing is left
+    to train. ``None`` when no run has a checkpoint to continue from (the cell starts again).
     """
     runs = run_chain(folder)
+    if runs and runs[-1].config_file.exists() and _finished(runs[-1]):
+        return runs[-1], _planned_end(runs[-1])
     for index in reversed(range(len(runs))):
         steps = _usable_checkpoint(runs[index])
         if steps is not None:
@@ -136,7 +152,7 @@ def resume_point(folder: Path) -> tuple[RunFolder, int] | None:
 #: the ``python -m sb3_dpc.run`` flags a continued run takes over from the cell's argv (the rest is the saved run's)
 CONTINUED_FLAGS: dict[str, str] = {
     "seed": "--seed", "save_freq": "--save-freq", "verbose": "--verbose", "log_interval": "--log-interval",
-    "n_eval_envs": "--n-eval-envs", "vec_env": "--vec-env", "device": "--device",
+    "n_eval_envs": "--n-eval-envs", "vec_env": "--vec-env", "device": "--device", "tensorboard_log": "-tb",
 }  # fmt: skip
 
 
@@ -147,8 +163,7 @@ def continue_command(cell: Cell, folder: Path, run: RunFolder, steps: int) -> li
 
     parser = make_parser()
     given = parser.parse_args(cell.spec["argv"])
-    planned = _start_step(run) + run.read_config()["n_timesteps"]
-    argv = ["-i", str(run.checkpoint_file(steps)), "-n", str(planned - steps), "--save-replay-buffer"]
+    argv = ["-i", str(run.checkpoint_file(steps)), "-n", str(_planned_end(run) - steps), "--save-replay-buffer"]
     for dest, flag in CONTINUED_FLAGS.items():
         if getattr(given, dest) != parser.get_default(dest) or dest == "seed":
             argv += [flag, str(getattr(given, dest))]
@@ -160,13 +175,20 @@ def continue_command(cell: Cell, folder: Path, run: RunFolder, steps: int) -> li
 def _run_training(cell: Cell, folder: Path, resume: tuple[RunFolder, int] | None = None) -> dict[str, Any]:
     from sb3_dpc import run  # the run machinery, imported where the cell runs
 
-    argv = train_command(cell, folder) if resume is None else continue_command(cell, folder, *resume)
-    try:
-        status = run.main(argv)
-    except SystemExit as exit_:  # bad input: the parser printed its one-line error to the log
-        status = exit_.code if isinstance(exit_.code, int) else 1
-    if status != 0:
-        raise RuntimeError(f"python -m sb3_dpc.run exited with status {status}: {_last_line(folder / LOG_FILE)}")
+    if resume is None or resume[1] < _planned_end(resume[0]):  # else: trained, stopped before its row was written
+        argv = train_command(cell, folder) if resume is None else continue_command(cell, folder, *resume)
+        try:
+            status = run.main(argv)
+        except SystemExit as exit_:  # bad input: the parser printed its one-line error to the log
+            status = exit_.code if isinstance(exit_.code, int) else 1
+        if status != 0:
+            message = _last_line(folder / LOG_FILE)
+            broken = None if resume is None else resume[0].checkpoint_file(resume[1])
+            if broken is not None and any(str(path) in message for path in (broken, *resume[0].companion_files(broken))):
+                # the checkpoint did not load (a crash mid-write): set aside, the next attempt passes it over
+                broken.rename(broken.with_name(broken.name + ".unloadable"))
+                message += f" ({broken.name} renamed to {broken.name}.unloadable: the next attempt goes back further)"
+            raise RuntimeError(f"python -m sb3_dpc.run exited with status {status}: {message}")
     runs = run_chain(folder)
     timing = json.loads(runs[-1].timing_file.read_text())
     planned = runs[-1].read_config()["n_timesteps"]
@@ -239,8 +261,9 @@ def execute_cell(cell: Cell, sweep_folder: str | os.PathLike[str], attempt: int 
     """
     Run one cell in this process and return its row; a finished cell writes ``complete.json`` (the row) last.
 
-    A cell folder left by an interrupted or failed attempt is cleared first. An error inside the cell does not
-    propagate: the row has ``status: "failed"`` and ``error`` (the traceback is in ``cell.log``).
+    A cell folder left by an interrupted or failed attempt is cleared first, unless it is a training cell with a
+    checkpoint to continue from (:func:`resume_point`). An error inside the cell does not propagate: the row has
+    ``status: "failed"`` and ``error`` (the traceback is in ``cell.log``).
 
     :param cell: the cell
     :param sweep_folder: the sweep's results folder (every worker must see it: a shared filesystem on a cluster)
@@ -266,7 +289,7 @@ def execute_cell(cell: Cell, sweep_folder: str | os.PathLike[str], attempt: int 
     mode = "w" if resume is None else "a"  # a continued cell keeps the log of its earlier attempts
     with open(folder / LOG_FILE, mode, buffering=1) as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
         if resume is not None:
-            print(f"continuing {resume[0].path.name} from its checkpoint at {resume[1]} env steps (attempt {attempt})")
+            print(f"continuing {resume[0].path.name} from step {resume[1]} (attempt {attempt})")
         try:
             result = _run_training(cell, folder, resume) if cell.kind == "train" else _run_model_error(cell)
         except Exception as error:  # reported in the row; the sweep carries on with the other cells

@@ -39,6 +39,15 @@ def _staged_call(step: Callable[[], Any], staged: list[tuple[str, str]]) -> Any:
     return result
 
 
+def count_calls_from_step_zero(callback: Any) -> None:
+    """
+    Start a callback's call count where an uninterrupted run's would be at this step (``num_timesteps // n_envs``),
+    so that a continued run (``-i``, ``reset_num_timesteps=False``) evaluates and checkpoints at the same env steps
+    (multiples of the frequency) as a run that was never stopped, not at frequency multiples from its own start.
+    """
+    callback.n_calls = callback.model.num_timesteps // callback.model.n_envs
+
+
 def atomic_save(save: Callable[[str], None], path: str | os.PathLike[str]) -> None:
     """Write ``path`` through ``save(tmp)`` and ``os.replace`` (a crash never leaves a partial file at ``path``)."""
     path = Path(path)
@@ -62,7 +71,9 @@ class AtomicCheckpointCallback(CheckpointCallback):
     SB3's ``CheckpointCallback`` whose checkpoints (agent, replay buffer, VecNormalize) are written atomically, each
     with ``rl_model_timing_<k>_steps.json`` when ``timing_fn`` is given: the wall seconds and env steps of this
     ``learn`` call up to the checkpoint and ``timing_fn(agent)`` (what ``timing.json`` would say had the run ended
-    there; a run continued from the checkpoint adds its own). Replay buffers are kept for the latest
+    there, before step k's world-model refit, which comes after the step's callbacks; a run continued from the
+    checkpoint adds its own). A continued run checkpoints at the env steps an uninterrupted one would (multiples of
+    ``save_freq``). Replay buffers are kept for the latest
     ``keep_replay_buffers`` checkpoints only (each holds the whole buffer: tens of MB on MuJoCo); older checkpoints
     keep their agent.
 
@@ -89,7 +100,8 @@ class AtomicCheckpointCallback(CheckpointCallback):
         self._staged: list[tuple[str, str]] = []
 
     def _on_training_start(self) -> None:
-        self._start, self._start_steps = time.perf_counter(), self.num_timesteps
+        count_calls_from_step_zero(self)
+        self._start, self._start_steps = time.perf_counter(), self.model.num_timesteps
 
     def _on_step(self) -> bool:
         self._staged.clear()
@@ -125,7 +137,12 @@ class AtomicEvalCallback(EvalCallback):
     """
     SB3's ``EvalCallback`` whose ``evaluations.npz`` and ``best_model.zip`` are written atomically: an evaluation
     writes them into a staging name (``.evaluations.partial.npz``, a ``.partial/`` folder) and moves them into place.
+    A continued run evaluates at the env steps an uninterrupted one would (multiples of ``eval_freq``).
     """
+
+    def _on_training_start(self) -> None:
+        super()._on_training_start()
+        count_calls_from_step_zero(self)
 
     def _on_step(self) -> bool:
         if not (self.eval_freq > 0 and self.n_calls % self.eval_freq == 0):

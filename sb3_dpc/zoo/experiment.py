@@ -373,5 +373,6 @@ def _make_agent(
     if replay_buffer.exists():
         load_replay_buffer(agent, replay_buffer)
     elif verbose >= 1:
-        print(f"no {replay_buffer.name} in {trained.path} (train with --save-replay-buffer): the replay buffer starts empty")
+        why = "train with --save-replay-buffer; checkpoints keep the latest two replay buffers"
+        print(f"no {replay_buffer.name} in {trained.path} ({why}): the replay buffer starts empty")
     return agent, eval_env

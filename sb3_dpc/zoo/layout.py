@@ -6,9 +6,9 @@ The RL Zoo's run-folder layout, so that rl_zoo3's loaders and plotting scripts r
         best_model.zip          the best agent of the deployment-env evaluations
         evaluations.npz         EvalCallback's evaluations (deployment env, kappa = 0)
         <rank>.monitor.csv      Monitor files of the training envs
-        rl_model_<k>_steps.zip  checkpoints (--save-freq), each with (--save-replay-buffer)
-                                rl_model_replay_buffer_<k>_steps.pkl, and rl_model_timing_<k>_steps.json
-                                (timing.json up to step k) and rl_model_vecnormalize_<k>_steps.pkl (normalize)
+        rl_model_<k>_steps.zip  checkpoints (--save-freq), each with rl_model_timing_<k>_steps.json (timing.json
+                                up to step k), rl_model_vecnormalize_<k>_steps.pkl (normalize) and
+                                rl_model_replay_buffer_<k>_steps.pkl (--save-replay-buffer; the latest two kept)
         replay_buffer.pkl       the real replay buffer (--save-replay-buffer)
         world_model.pt          the world model alone (model-based algos)
         timing.json             wall time and its split
