@@ -191,9 +191,8 @@ def _run_training(cell: Cell, folder: Path, resume: tuple[RunFolder, int] | None
             raise RuntimeError(f"python -m sb3_dpc.run exited with status {status}: {message}")
     runs = run_chain(folder)
     timing = json.loads(runs[-1].timing_file.read_text())
-    planned = runs[-1].read_config()["n_timesteps"]
-    if timing["n_timesteps"] < planned:  # Ctrl-C inside the run: the run saved its agent, the cell is not finished
-        raise KeyboardInterrupt(f"{runs[-1].path} stopped at {timing['n_timesteps']} of {planned} steps")
+    if not _finished(runs[-1]):  # Ctrl-C inside the run: the run saved its agent, the cell is not finished
+        raise KeyboardInterrupt(f"{runs[-1].path} stopped at {timing['n_timesteps']} of {_planned_end(runs[-1])} steps")
     result: dict[str, Any] = {
         "run": str(runs[-1].path.relative_to(folder.parent.parent)),
         "command": "python -m sb3_dpc.run " + shlex.join(train_command(cell, folder)),
