@@ -481,3 +481,26 @@ def test_interrupted_cell_with_checkpoints_continues_from_its_latest(tmp_path, m
     # a finished cell is not continued again
     assert run_sweep([cell], tmp_path, workers=1, progress=False)[0]["cell_seconds"] == again["cell_seconds"]
     assert f"skip {cell.cell_id}" in (tmp_path / "sweep.log").read_text()
+
+
+def test_ctrl_c_in_a_continued_run_reports_the_absolute_step(tmp_path, monkeypatch) -> None:
+    (cell,) = train_cells(
+        ["Linear"], ["sac"], [0], params=TINY, preset="cpu", n_timesteps=600, eval_freq=200, eval_episodes=1,
+        run_flags=["--verbose", "0", *checkpoint_flags(100)],
+    )  # fmt: skip
+    evaluate = AtomicEvalCallback._on_step
+
+    def stopped_after(steps: int, error: BaseException):
+        def on_step(self):
+            if self.num_timesteps > steps:
+                raise error
+            return evaluate(self)
+
+        return on_step
+
+    monkeypatch.setattr(AtomicEvalCallback, "_on_step", stopped_after(350, FloatingPointError("the machine went away")))
+    assert execute_cell(cell, tmp_path)["status"] == "failed"
+    monkeypatch.setattr(AtomicEvalCallback, "_on_step", stopped_after(450, KeyboardInterrupt()))
+    # the continued run (from 300) trained 151 steps of its own: the cell stopped at step 451 of its 600
+    with pytest.raises(KeyboardInterrupt, match=r"_2 stopped at step 451 of 600$"):
+        execute_cell(cell, tmp_path)

@@ -192,7 +192,8 @@ def _run_training(cell: Cell, folder: Path, resume: tuple[RunFolder, int] | None
     runs = run_chain(folder)
     timing = json.loads(runs[-1].timing_file.read_text())
     if not _finished(runs[-1]):  # Ctrl-C inside the run: the run saved its agent, the cell is not finished
-        raise KeyboardInterrupt(f"{runs[-1].path} stopped at {timing['n_timesteps']} of {_planned_end(runs[-1])} steps")
+        stopped = _start_step(runs[-1]) + timing["n_timesteps"]  # a continued run's timing counts its own steps
+        raise KeyboardInterrupt(f"{runs[-1].path} stopped at step {stopped} of {_planned_end(runs[-1])}")
     result: dict[str, Any] = {
         "run": str(runs[-1].path.relative_to(folder.parent.parent)),
         "command": "python -m sb3_dpc.run " + shlex.join(train_command(cell, folder)),
