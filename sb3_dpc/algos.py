@@ -4,16 +4,20 @@
 The agent acts in the real (confounded) env; :class:`DPCDynamicsCallback` fits the world model on the real
 replay buffer every ``model_train_freq`` steps and fills the model buffer by rollouts of the host's strategy
 (MBPO, M2AC or MACURA, :mod:`sb3_dpc.rollouts`); SAC's gradient steps sample ``real_ratio`` real rows and the rest
-model rows. The world model is saved inside the agent's zip (without its optimiser state, so the zip stays
-small); the rollout strategy is rebuilt from its name and kwargs.
+model rows. The agent's zip holds what continuing its training needs, as SB3's hold their optimisers: the world
+model (and a reference model) with its optimiser state, and the dynamics callback's schedule (the step of the last
+fit, the fits so far, the rollout strategy's running statistics); the rollout strategy is rebuilt from its name and
+kwargs. The model buffer is not saved: a continued ``learn`` refits at its first step to refill it.
 """
 
 from collections.abc import Sequence
 from typing import Any, NamedTuple, TypeVar
 
 import numpy as np
+import torch as th
 from stable_baselines3 import SAC
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.save_util import load_from_zip_file, recursive_getattr
 from stable_baselines3.common.type_aliases import MaybeCallback
 
 from sb3_dpc.buffers import ProxyReplayBuffer
@@ -21,6 +25,7 @@ from sb3_dpc.callbacks import DPCDynamicsCallback
 from sb3_dpc.envs.termination import TerminationFn
 from sb3_dpc.rollouts import RolloutStrategy, check_rollout_strategy, check_schedule, make_rollout_strategy
 from sb3_dpc.sac_step import critic_frozen_in_actor_loss
+from sb3_dpc.utils import continuation_seed
 from sb3_dpc.world_models import WORLD_MODELS, WorldModel, make_world_model
 
 SelfSACDPC = TypeVar("SelfSACDPC", bound="SACDPC")
@@ -51,7 +56,7 @@ class SACDPC(SAC):
     :param reference_world_model: optional second world model ("naive", "adjusted" or "dpc"), fitted beside the one in
         use on the same real data at every fit and evaluated on the same k-step truth (``model/reference_kstep_error_*``;
         needs ``oracle_env``): an in-run comparison of two models on the states this policy visits, at the cost of a
-        second fit; it never feeds the rollouts and is not saved with the agent
+        second fit; it never feeds the rollouts
     :param reference_world_model_kwargs: its constructor kwargs (default: ``world_model_kwargs``)
     :param rollout_strategy: the host: "mbpo" (:class:`~sb3_dpc.rollouts.MBPORollout`), "m2ac"
         (:class:`~sb3_dpc.rollouts.M2ACRollout`) or "macura" (:class:`~sb3_dpc.rollouts.MACURARollout`)
@@ -131,6 +136,8 @@ class SACDPC(SAC):
         self.rollout_strategy: RolloutStrategy | None = None
         self.termination_fn = termination_fn  # None: the callback reads the env's (and refuses an env without one)
         self.dynamics_callback: DPCDynamicsCallback | None = None
+        #: the dynamics callback's schedule when the agent was saved (:meth:`DPCDynamicsCallback.schedule_state`)
+        self.dynamics_state: dict[str, Any] | None = None
         if _init_setup_model:
             self._setup_model()
 
@@ -153,6 +160,8 @@ class SACDPC(SAC):
         self.rollout_strategy = make_rollout_strategy(
             self.rollout_strategy_name, self.rollout_kwargs, rollout_schedule=self.rollout_schedule, task=self.env_task
         )
+        if self.dynamics_state is not None:  # a loaded agent: the strategy's running statistics when it was saved
+            self.rollout_strategy.set_state(self.dynamics_state["rollout_strategy"])
         self.world_model = self._make_world_model(self.world_model_name, self.world_model_kwargs)
         if self.world_model.n_elites < self.rollout_strategy.min_elites:
             raise ValueError(
@@ -176,9 +185,14 @@ class SACDPC(SAC):
             **kwargs,
         )
 
-    def make_dynamics_callback(self) -> DPCDynamicsCallback:
-        """The callback that fits the world model and fills the model buffer (built anew for every ``learn``)."""
-        return DPCDynamicsCallback(
+    def make_dynamics_callback(self, continued: bool = False) -> DPCDynamicsCallback:
+        """
+        The callback that fits the world model and fills the model buffer (built anew for every ``learn``).
+
+        :param continued: go on with the schedule of the previous ``learn`` (in this process, or the one saved with
+            the agent), as ``learn(reset_num_timesteps=False)`` does
+        """
+        callback = DPCDynamicsCallback(
             self.world_model,
             model_train_freq=self.model_train_freq,
             rollout_batch_size=self.rollout_batch_size,
@@ -195,12 +209,16 @@ class SACDPC(SAC):
             rollout_strategy=self.rollout_strategy,
             verbose=self.verbose,
         )
+        state = self.dynamics_state if self.dynamics_callback is None else self.dynamics_callback.schedule_state()
+        if continued and state is not None:
+            callback.resume_schedule(state)
+        return callback
 
     def _callback_seed(self) -> int | None:
         # the agent's seed for the first learn; a continued run (learn again) gets a new stream, not the first one again
         if self.seed is None or self.num_timesteps == 0:
             return self.seed
-        return int(np.random.SeedSequence([self.seed, self.num_timesteps]).generate_state(1)[0])
+        return continuation_seed(self.seed, self.num_timesteps)
 
     def learn(
         self: SelfSACDPC,
@@ -211,7 +229,7 @@ class SACDPC(SAC):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfSACDPC:
-        self.dynamics_callback = self.make_dynamics_callback()
+        self.dynamics_callback = self.make_dynamics_callback(continued=not reset_num_timesteps and self.num_timesteps > 0)
         callbacks: list[BaseCallback] = [self.dynamics_callback]
         if isinstance(callback, list):
             callbacks += callback
@@ -230,9 +248,29 @@ class SACDPC(SAC):
         excluded = ["world_model", "reference_world_model", "oracle_env", "dynamics_callback", "rollout_strategy"]
         return [*super()._excluded_save_params(), *excluded]
 
+    def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
+        if self.dynamics_callback is not None:
+            self.dynamics_state = self.dynamics_callback.schedule_state()
+        super().save(path, exclude, include)
+
+    def _world_model_names(self) -> list[str]:
+        return ["world_model"] + (["reference_world_model"] if self.reference_world_model is not None else [])
+
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, variables = super()._get_torch_save_params()
-        return [*state_dicts, "world_model"], variables
+        models = self._world_model_names()
+        return [*state_dicts, *models, *(f"{name}.optimizer" for name in models)], variables
+
+    def set_parameters(self, load_path_or_dict: Any, exact_match: bool = True, device: th.device | str = "auto") -> None:
+        params = load_path_or_dict
+        if not isinstance(params, dict):
+            _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
+        # zips saved before the world models' optimisers (and a reference model) were saved: those keep their state
+        # as built, a fresh optimiser as those zips always gave
+        models = self._world_model_names()
+        optional = [*models[1:], *(f"{name}.optimizer" for name in models)]
+        kept = {name: recursive_getattr(self, name).state_dict() for name in optional if name not in params}
+        super().set_parameters({**params, **kept}, exact_match=exact_match, device=device)
 
 
 class AlgoSpec(NamedTuple):

@@ -165,6 +165,32 @@ class DPCDynamicsCallback(BaseCallback):
         self.n_skipped_fits = 0
         self.kstep_errors: list[dict[str, float]] = []
         self._last_fit_step: int | None = None
+        #: due fits since training began, a continued run's included (:meth:`resume_schedule`): the k-step schedule
+        self.fit_index = 0
+        self._refill = False  # a continued run's model buffer starts empty: fit at the first chance, due or not
+
+    def schedule_state(self) -> dict[str, Any]:
+        """
+        What a continued run needs to keep this run's schedule (``SACDPC`` saves it with the agent): the step of the
+        last due fit, the due fits so far, and the rollout strategy's running statistics.
+        """
+        return {
+            "last_fit_step": self._last_fit_step,
+            "fit_index": self.fit_index,
+            "rollout_strategy": self.rollout_strategy.get_state(),
+        }
+
+    def resume_schedule(self, state: dict[str, Any]) -> None:
+        """
+        Go on with a previous run's schedule (:meth:`schedule_state`): fits and k-step evaluations fall on the steps
+        the run would have used uninterrupted. The model buffer is not saved with an agent, so the first rollout end
+        from ``learning_starts`` with enough data fits and refills it even when no fit is due; that extra fit leaves
+        the schedule as it was.
+        """
+        self._last_fit_step = state["last_fit_step"]
+        self.fit_index = int(state["fit_index"])
+        self.rollout_strategy.set_state(state["rollout_strategy"])
+        self._refill = True
 
     def _init_callback(self) -> None:
         buffer = self.model.replay_buffer
@@ -220,20 +246,27 @@ class DPCDynamicsCallback(BaseCallback):
         return False
 
     def _on_rollout_end(self) -> None:
-        due = self._last_fit_step is None or self.num_timesteps - self._last_fit_step >= self.model_train_freq
-        if self.num_timesteps < self.learning_starts or not due:
+        last = self._last_fit_step
+        due = last is None or self.num_timesteps - last >= self.model_train_freq
+        if self.num_timesteps < self.learning_starts or not (due or self._refill):
             return
         buffer: ProxyReplayBuffer = self.model.replay_buffer
         if not self._enough_data(buffer):
             return
         held_out = None
-        if self.oracle_env is not None and self._last_fit_step is not None and (self.n_fits - 1) % self.kstep_eval_freq == 0:
+        if due and self.oracle_env is not None and last is not None and (self.fit_index - 1) % self.kstep_eval_freq == 0:
             # the model in use since the last fit, from the real states that arrived since (it was not fitted on them)
-            written = min((self.num_timesteps - self._last_fit_step) // buffer.n_envs, buffer.buffer_size)
+            written = min((self.num_timesteps - last) // buffer.n_envs, buffer.buffer_size)
             held_out = self.kstep_interventional_error(buffer, self._rows_since(buffer, written))
         if held_out:
-            self.kstep_errors.append({"timesteps": self.num_timesteps, "model_fitted_at": self._last_fit_step} | held_out)
-        self._last_fit_step = self.num_timesteps
+            self.kstep_errors.append({"timesteps": self.num_timesteps, "model_fitted_at": last} | held_out)
+        if due:
+            self.fit_index += 1
+            if self._refill and last is not None:  # a continued run's first fit stands for the one due at its step
+                self._last_fit_step = last + (self.num_timesteps - last) // self.model_train_freq * self.model_train_freq
+            else:
+                self._last_fit_step = self.num_timesteps
+        self._refill = False
         real = buffer.real_transitions()
         start = time.perf_counter()
         stats = self.world_model.fit(real, **self.fit_kwargs)

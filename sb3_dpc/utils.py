@@ -7,7 +7,13 @@ import tempfile
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
 import yaml
+
+
+def continuation_seed(seed: int, steps: int) -> int:
+    """The seed of what continues at env step ``steps`` a run seeded ``seed``: a new stream, not the first one again."""
+    return int(np.random.SeedSequence([seed, steps]).generate_state(1)[0])
 
 
 def is_int(value: Any) -> bool:

@@ -1,4 +1,5 @@
 import contextlib
+import copy
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -10,7 +11,9 @@ from agents import tiny_sac
 from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.save_util import load_from_zip_file, save_to_zip_file
 from stable_baselines3.common.vec_env import VecNormalize
 from torch.utils.flop_counter import FlopCounterMode
 
@@ -433,10 +436,86 @@ def test_load_and_continue_learning(with_buffer: bool, tmp_path) -> None:
     loaded.learn(150, reset_num_timesteps=False)
     callback = loaded.dynamics_callback
     assert loaded.num_timesteps == 350
+    # the saved schedule: the last fit at 200, the next due at 300; the model buffer is refilled at the first chance
     if with_buffer:
-        assert callback.n_skipped_fits == 0 and callback.n_fits == 2  # at 201 (due at once) and 301
+        assert callback.n_skipped_fits == 0 and callback.n_fits == 2  # at 201 (the refill) and 300
     else:
-        assert callback.n_skipped_fits == 3 and callback.n_fits == 2  # 1-3 rows are too few; fits at 204 and 304
+        assert callback.n_skipped_fits == 3 and callback.n_fits == 2  # 1-3 rows are too few; fits at 204 and 300
+    assert callback.schedule_state()["last_fit_step"] == 300 and callback.fit_index == 3  # 100, 200, 300
+
+
+class _Snapshot(BaseCallback):
+    """What a continued run should get back, copied at one step (after the checkpoint callback before it)."""
+
+    def __init__(self, at: int):
+        super().__init__()
+        self.at = at
+        self.saved: dict = {}
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps == self.at:
+            agent = self.model
+            self.saved = copy.deepcopy({
+                "optimizer": agent.world_model.optimizer.state_dict(),
+                "reference": agent.reference_world_model.state_dict(include_optimizer=True),
+                "borders": list(agent.rollout_strategy.borders),
+            })  # fmt: skip
+        return True
+
+
+def _assert_same_tensors(left, right) -> None:
+    if isinstance(left, th.Tensor):
+        assert th.equal(left, right)
+    elif isinstance(left, dict):
+        assert left.keys() == right.keys()
+        for key in left:
+            _assert_same_tensors(left[key], right[key])
+    elif isinstance(left, list | tuple):
+        assert len(left) == len(right)
+        for a, b in zip(left, right, strict=True):
+            _assert_same_tensors(a, b)
+    else:
+        assert left == right
+
+
+def test_a_continued_run_keeps_the_schedule_and_the_models_state(tmp_path) -> None:
+    """
+    From a checkpoint, the fits and the k-step evaluations fall on the steps of the uninterrupted run, and the zip
+    gives back the world model's optimiser, the reference model (weights and optimiser) and MACURA's borders.
+    """
+    th.set_num_threads(1)
+    kwargs = {**TINY_AGENT, "world_model_kwargs": {**TINY_MODEL, "ensemble_size": 3, "n_elites": 2}, "kstep_eval_freq": 2,
+              "rollout_strategy": "macura", "rollout_kwargs": {"zeta": 95, "xi": 2.0, "max_horizon": 3},
+              "reference_world_model": "naive"}  # fmt: skip
+    env = make_vec_env(LINEAR_ENV_ID, n_envs=1, seed=0)
+    agent = SACDPC("MlpPolicy", env, world_model="naive", oracle_env=gym.make(LINEAR_ENV_ID), seed=0, device="cpu", **kwargs)
+    snapshot = _Snapshot(300)
+    agent.learn(600, callback=[CheckpointCallback(300, str(tmp_path), save_replay_buffer=True), snapshot])
+    assert snapshot.saved["optimizer"]["state"] and snapshot.saved["borders"]  # fitted, rolled out: something to keep
+
+    loaded = SACDPC.load(tmp_path / "rl_model_300_steps.zip", env=make_vec_env(LINEAR_ENV_ID, n_envs=1, seed=1),
+                         oracle_env=gym.make(LINEAR_ENV_ID), device="cpu")  # fmt: skip
+    _assert_same_tensors(loaded.world_model.optimizer.state_dict(), snapshot.saved["optimizer"])
+    _assert_same_tensors(loaded.reference_world_model.state_dict(include_optimizer=True), snapshot.saved["reference"])
+    assert list(loaded.rollout_strategy.borders) == snapshot.saved["borders"]
+    loaded.load_replay_buffer(tmp_path / "rl_model_replay_buffer_300_steps.pkl")
+    loaded.learn(300, reset_num_timesteps=False)
+    # uninterrupted: fits at 100, 200, ..., 600, k-step evaluations before every second (200, 400, 600); the checkpoint
+    # at 300 comes before that step's fit, which the continued run makes at 301 in its place
+    steps = [(entry["timesteps"], entry["model_fitted_at"]) for entry in agent.dynamics_callback.kstep_errors]
+    assert steps == [(200, 100), (400, 300), (600, 500)]
+    continued = loaded.dynamics_callback
+    assert [(entry["timesteps"], entry["model_fitted_at"]) for entry in continued.kstep_errors] == steps[1:]
+    assert continued.n_fits == 4 and continued.schedule_state()["last_fit_step"] == 600 and continued.fit_index == 6
+    assert "reference_kstep_error_1" in continued.kstep_errors[0]
+
+    # a zip from before the optimisers and the reference model were saved loads, with those as built
+    data, params, variables = load_from_zip_file(tmp_path / "rl_model_300_steps.zip", device="cpu")
+    older = {name: value for name, value in params.items() if not name.endswith("optimizer") or "world_model" not in name}
+    older.pop("reference_world_model")
+    save_to_zip_file(tmp_path / "older.zip", data=data, params=older, pytorch_variables=variables)
+    old = SACDPC.load(tmp_path / "older.zip", env=env, oracle_env=gym.make(LINEAR_ENV_ID), device="cpu")
+    assert not old.world_model.optimizer.state_dict()["state"] and old.critic.optimizer.state_dict()["state"]
 
 
 def _model_buffer_after(agent: SACDPC, steps: int) -> np.ndarray:

@@ -411,8 +411,8 @@ def test_sweep_cli_exit_status_1_when_a_cell_failed(tmp_path, capsys, monkeypatc
 
 def test_interrupted_cell_with_checkpoints_continues_from_its_latest(tmp_path, monkeypatch) -> None:
     (cell,) = train_cells(
-        ["Linear"], ["sac-dpc"], [0], params=TINY, algo_params={"sac-dpc": TINY_MODEL_BASED}, preset="cpu",
-        n_timesteps=600, eval_freq=200, eval_episodes=1, run_flags=["--verbose", "0", *checkpoint_flags(100)],
+        ["Linear"], ["sac-dpc"], [0], params=TINY, algo_params={"sac-dpc": {**TINY_MODEL_BASED, "kstep_eval_freq": 2}},
+        preset="cpu", n_timesteps=600, eval_freq=200, eval_episodes=1, run_flags=["--verbose", "0", *checkpoint_flags(100)],
     )  # fmt: skip
     evaluate = AtomicEvalCallback._on_step
 
@@ -466,6 +466,10 @@ def test_interrupted_cell_with_checkpoints_continues_from_its_latest(tmp_path, m
     second_timing = json.loads(second.timing_file.read_text())
     assert first_timing["kstep_errors"] and all(entry["timesteps"] <= 500 for entry in first_timing["kstep_errors"])
     assert timing["kstep_errors"] == first_timing["kstep_errors"] + second_timing["kstep_errors"]
+    # the uninterrupted run's schedule (fits every 100 steps, an evaluation before every second): to 400 in the first
+    # run's checkpoint, then at 600 (the fit due at 500 is the continued run's first, made at 501)
+    measured = [(entry["timesteps"], entry["model_fitted_at"]) for entry in timing["kstep_errors"]]
+    assert measured == [(200, 100), (400, 300), (600, 500)]
     assert timing["model_fits"] == first_timing["model_fits"] + second_timing["model_fits"]
     # the continued run started from the checkpoint's agent and replay buffer, not empty ones: the checkpoint at 500
     # holds 499 transitions (SB3's CheckpointCallback runs before the step's transition is stored), 100 more since

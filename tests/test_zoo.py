@@ -52,7 +52,8 @@ def test_continue_training_with_the_saved_replay_buffer(dpc_run, tmp_path) -> No
     (folder,) = (tmp_path / "logs" / "sac-dpc").iterdir()
     assert list(np.load(folder / "evaluations.npz")["timesteps"]) == [400, 500]  # the step count goes on from 300
     timing = json.loads((folder / "timing.json").read_text())
-    assert timing["n_timesteps"] == 200 and timing["skipped_fits"] == 0 and timing["model_fits"] == 2
+    # the refill of the model buffer at 301 (the last fit was at 300), then the fits due at 400 and 500
+    assert timing["n_timesteps"] == 200 and timing["skipped_fits"] == 0 and timing["model_fits"] == 3
     assert yaml.safe_load((folder / LINEAR / "config.yml").read_text())["gradient_steps"] == 2
     assert yaml.safe_load((folder / LINEAR / "args.yml").read_text())["trained_agent"].endswith(f"{LINEAR}.zip")
     agent, _ = run.load_run(folder, device="cpu")
@@ -72,6 +73,11 @@ def test_continue_from_a_checkpoint_with_its_own_replay_buffer(dpc_run, tmp_path
     agent.load_replay_buffer(folder / "replay_buffer.pkl")
     # the checkpoint's 199 transitions (taken before step 200's is stored) and 200 more, not the final buffer's 300
     assert agent.num_timesteps == 400 and agent.replay_buffer.size() == 199 + 200
+    # the continued run's env stream is a new one: its first episode does not start where the first run's did
+    first_obs = agent.replay_buffer.observations[[0, 199], 0]
+    assert not np.allclose(first_obs[0], first_obs[1])
+    # its fits go on with the saved schedule: the fit due at 200 (made at 201), then 300 and 400
+    assert json.loads((folder / "timing.json").read_text())["model_fits"] == 3
 
 
 def test_continue_training_without_a_replay_buffer_skips_fits_until_there_is_data(dpc_run, tmp_path) -> None:
@@ -83,7 +89,8 @@ def test_continue_training_without_a_replay_buffer_skips_fits_until_there_is_dat
     assert "the replay buffer starts empty" in result.stdout and "world-model fit skipped at step 301" in result.stdout
     (folder,) = (tmp_path / "logs" / "sac-dpc").iterdir()
     timing = json.loads((folder / "timing.json").read_text())
-    assert timing["skipped_fits"] == 3 and timing["model_fits"] == 2  # 1, 2, 3 rows are too few; fits at 304 and 404
+    # 1, 2, 3 rows are too few; the refill at 304, then the fits due at 400 and 500
+    assert timing["skipped_fits"] == 3 and timing["model_fits"] == 3
 
 
 def test_continue_training_rejects_what_cannot_change(dpc_run, tmp_path, capsys) -> None:

@@ -9,7 +9,8 @@ folder without ``complete.json`` is an interrupted or failed cell: it is cleared
 training cell whose run saved checkpoints with their replay buffers (``--save-freq K --save-replay-buffer``): it
 continues from its latest complete checkpoint (``-i rl_model_<k>_steps.zip -n <the steps left>``, the RL Zoo's
 continued run, in ``logs/<algo>/<env_id>_2/``), and its row joins the runs' evaluations and timing at the
-checkpoints they continued from (:func:`resume_point`).
+checkpoints they continued from (:func:`resume_point`); and a training cell whose run finished but was stopped before
+its row was written: the row is built from the run, nothing trains again.
 """
 
 import contextlib

@@ -23,7 +23,7 @@ the bridge too, without the residual noise).
 import numbers
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
@@ -95,6 +95,15 @@ class RolloutStrategy(ABC):
         :param batch_size: rollout rows per round
         """
         return ModelReplayBuffer(buffer_size, observation_space, action_space, device=device)
+
+    def get_state(self) -> dict[str, Any]:
+        """The running statistics a continued run keeps (plain JSON values; default: none)."""
+        return {}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`get_state` returned."""
+        if state:
+            raise ValueError(f"{type(self).__name__} keeps no running statistics, got {sorted(state)}")
 
     @abstractmethod
     def rollout(

@@ -7,6 +7,7 @@ divergence averaged over member pairs, first reaches a threshold set from the fi
 
 from collections import deque
 from itertools import combinations
+from typing import Any
 
 import numpy as np
 from stable_baselines3.common.buffers import ReplayBuffer
@@ -126,6 +127,12 @@ class MACURARollout(RowwiseRolloutStrategy):
 
     def max_stored_per_round(self, batch_size: int) -> int:
         return self.max_horizon * batch_size
+
+    def get_state(self) -> dict[str, Any]:
+        return {"borders": list(self.borders)}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        self.borders = deque(state["borders"], maxlen=self.border_history)
 
     def update_threshold(self, first_uncertainty: np.ndarray) -> tuple[float, float]:
         """

@@ -532,7 +532,8 @@ class WorldModel(ABC):
         """
         Everything needed to rebuild the model (constructor arguments, weights, normalisers, elites, generator,
         proxy data), as tensors and plain containers. SB3 stores this inside an agent's zip
-        (``SACDPC._get_torch_save_params``); the optimiser state is left out unless asked for, to keep that small.
+        (``SACDPC._get_torch_save_params``), and the optimiser beside it as its own entry (``world_model.optimizer``, as
+        SB3 saves its optimisers); here the optimiser state is left out unless asked for.
         """
         payload = {
             "class_name": type(self).__name__,

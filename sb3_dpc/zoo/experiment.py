@@ -22,7 +22,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from sb3_dpc.algos import ALGOS, SACDPC
 from sb3_dpc.envs.registration import resolve_env_id
 from sb3_dpc.hyperparams import RUN_KEYS, check_keys, check_values, config_path, load_hyperparams, merge_params
-from sb3_dpc.utils import atomic_write_json, atomic_write_text
+from sb3_dpc.utils import atomic_write_json, atomic_write_text, continuation_seed
 from sb3_dpc.zoo.agents import build_agent, load_agent, load_replay_buffer
 from sb3_dpc.zoo.callbacks import AtomicCheckpointCallback, AtomicEvalCallback, AtomicSaveVecNormalizeCallback, atomic_save
 from sb3_dpc.zoo.deployment import open_run
@@ -370,6 +370,9 @@ def _make_agent(
     agent = load_agent(
         trained_zip, algo, env=train_env, device=device, seed=seed, tensorboard_log=tb_root, verbose=verbose, **overrides
     )
+    # the continued run's random streams (the envs', the actions', torch's) are new ones, not its first steps' again
+    agent.set_random_seed(continuation_seed(seed, agent.num_timesteps))
+    eval_env.seed(continuation_seed(seed, agent.num_timesteps) + 1000)
     if replay_buffer.exists():
         load_replay_buffer(agent, replay_buffer)
     elif verbose >= 1:
