@@ -431,7 +431,9 @@ def test_interrupted_cell_with_checkpoints_continues_from_its_latest(tmp_path, m
     assert sorted(path.name for path in first.path.glob("rl_model_replay_buffer_*")) == [
         "rl_model_replay_buffer_400_steps.pkl", "rl_model_replay_buffer_500_steps.pkl"
     ]  # fmt: skip
-    assert resume_point(folder) == (first, 500)
+    stale = first.path / ".rl_model_replay_buffer_600_steps.partial.pkl"  # killed while writing a checkpoint
+    stale.write_bytes(b"half a replay buffer")
+    assert resume_point(folder) == (first, 500) and not stale.exists()
     # a checkpoint whose last evaluation due (400) is missing is passed over: here no earlier one keeps its buffer
     evaluations = first.path / "evaluations.npz"
     saved = evaluations.read_bytes()

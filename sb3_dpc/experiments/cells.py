@@ -28,6 +28,7 @@ import numpy as np
 import torch as th
 
 from sb3_dpc.utils import atomic_write_json
+from sb3_dpc.zoo.callbacks import PARTIAL
 from sb3_dpc.zoo.layout import RunFolder, checkpoint_steps
 
 CELL_KINDS: tuple[str, ...] = ("train", "model_error")
@@ -136,9 +137,16 @@ def resume_point(folder: Path) -> tuple[RunFolder, int] | None:
     Where an interrupted training cell continues: the latest run of its chain with a usable checkpoint and that
     checkpoint's step; the runs after it (interrupted before any checkpoint of their own) are removed. A chain whose
     last run finished (the cell was stopped before writing its row) gives that run and its last step: nothing is left
-    to train. ``None`` when no run has a checkpoint to continue from (the cell starts again).
+    to train. ``None`` when no run has a checkpoint to continue from (the cell starts again). Staged files a killed
+    run left (``.<name>.partial<suffix>``) are removed.
     """
     runs = run_chain(folder)
+    for run in runs:  # staged files of a run killed while writing them (no process writes here now)
+        for stale in run.path.glob(f".*{PARTIAL}*"):
+            if stale.is_dir():
+                shutil.rmtree(stale)
+            else:
+                stale.unlink()
     if runs and runs[-1].config_file.exists() and _finished(runs[-1]):
         return runs[-1], _planned_end(runs[-1])
     for index in reversed(range(len(runs))):
