@@ -433,7 +433,10 @@ def test_interrupted_cell_with_checkpoints_continues_from_its_latest(tmp_path, m
     ]  # fmt: skip
     stale = first.path / ".rl_model_replay_buffer_600_steps.partial.pkl"  # killed while writing a checkpoint
     stale.write_bytes(b"half a replay buffer")
-    assert resume_point(folder) == (first, 500) and not stale.exists()
+    staged_best = first.path / ".partial"  # killed while writing a new best model
+    staged_best.mkdir()
+    (staged_best / "best_model.zip").write_bytes(b"PK\x03")
+    assert resume_point(folder) == (first, 500) and not stale.exists() and not staged_best.exists()
     # a checkpoint whose last evaluation due (400) is missing is passed over: here no earlier one keeps its buffer
     evaluations = first.path / "evaluations.npz"
     saved = evaluations.read_bytes()

@@ -138,11 +138,11 @@ def resume_point(folder: Path) -> tuple[RunFolder, int] | None:
     checkpoint's step; the runs after it (interrupted before any checkpoint of their own) are removed. A chain whose
     last run finished (the cell was stopped before writing its row) gives that run and its last step: nothing is left
     to train. ``None`` when no run has a checkpoint to continue from (the cell starts again). Staged files a killed
-    run left (``.<name>.partial<suffix>``) are removed.
+    run left (``.<name>.partial<suffix>``, the best model's ``.partial/`` folder) are removed.
     """
     runs = run_chain(folder)
     for run in runs:  # staged files of a run killed while writing them (no process writes here now)
-        for stale in run.path.glob(f".*{PARTIAL}*"):
+        for stale in [*run.path.glob(f".*{PARTIAL}*"), *run.path.glob(PARTIAL)]:
             if stale.is_dir():
                 shutil.rmtree(stale)
             else:
