@@ -83,3 +83,24 @@ def test_a_best_model_left_in_the_staging_folder_is_not_moved_into_place(agent, 
     callback.best_mean_reward = np.inf  # the next evaluation is not a new best: it saves nothing
     callback.on_step()
     assert (tmp_path / "best_model.zip").read_bytes() == best
+
+
+def test_a_checkpoint_is_written_after_the_evaluation_due_at_its_step(agent, tmp_path, monkeypatch) -> None:
+    """The run's callbacks evaluate before they checkpoint: the checkpoint's timing counts that evaluation, and a run
+    killed between the two never leaves a checkpoint whose step's evaluation is missing."""
+    from sb3_dpc.zoo.experiment import _callbacks
+    from sb3_dpc.zoo.layout import RunFolder
+
+    eval_env = Monitor(gym.make("Pendulum-v1", max_episode_steps=20))
+    resolved = {"n_envs": 1, "eval_freq": 1}
+    callbacks = _callbacks(RunFolder(tmp_path, "Pendulum-v1"), eval_env, resolved, 1, 1, False, False, 0)
+    evaluated_at_checkpoint = []
+    checkpoint_step = AtomicCheckpointCallback._checkpoint_step
+
+    def recording(self) -> bool:
+        evaluated_at_checkpoint.append(int(np.load(tmp_path / "evaluations.npz")["timesteps"].max()))
+        return checkpoint_step(self)
+
+    monkeypatch.setattr(AtomicCheckpointCallback, "_checkpoint_step", recording)
+    agent.learn(2, callback=callbacks)
+    assert evaluated_at_checkpoint == [1, 2]

@@ -70,7 +70,8 @@ class AtomicCheckpointCallback(CheckpointCallback):
     """
     SB3's ``CheckpointCallback`` whose checkpoints (agent, replay buffer, VecNormalize) are written atomically, each
     with ``rl_model_timing_<k>_steps.json`` when ``timing_fn`` is given: the wall seconds and env steps of this
-    ``learn`` call up to the checkpoint and ``timing_fn(agent)`` (what ``timing.json`` would say had the run ended
+    ``learn`` call up to the checkpoint (with the evaluation due at step k where the eval callback comes first in the
+    list, as in ``python -m sb3_dpc.run``) and ``timing_fn(agent)`` (what ``timing.json`` would say had the run ended
     there, before step k's world-model refit, which comes after the step's callbacks; a run continued from the
     checkpoint adds its own). A continued run checkpoints at the env steps an uninterrupted one would (multiples of
     ``save_freq``). Replay buffers are kept for the latest

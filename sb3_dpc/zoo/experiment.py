@@ -155,18 +155,7 @@ def _callbacks(
 ) -> list[BaseCallback]:
     n_envs = resolved["n_envs"]
     callbacks: list[BaseCallback] = [progress_callback()] if progress else []
-    if save_freq > 0:
-        callbacks.append(
-            AtomicCheckpointCallback(
-                max(save_freq // n_envs, 1),
-                str(run.path),
-                name_prefix=CHECKPOINT_PREFIX,
-                save_replay_buffer=save_replay_buffer,
-                save_vecnormalize=True,
-                timing_fn=world_model_timing,
-                verbose=verbose,
-            )
-        )
+    # the evaluation due at a checkpoint's step runs first: it is in that checkpoint's timing and on disk with it
     if resolved["eval_freq"] > 0:
         on_best = (
             AtomicSaveVecNormalizeCallback(save_freq=1, save_path=str(run.params_dir)) if resolved.get("normalize") else None
@@ -180,6 +169,18 @@ def _callbacks(
                 log_path=str(run.path),
                 best_model_save_path=str(run.path),
                 deterministic=True,
+                verbose=verbose,
+            )
+        )
+    if save_freq > 0:
+        callbacks.append(
+            AtomicCheckpointCallback(
+                max(save_freq // n_envs, 1),
+                str(run.path),
+                name_prefix=CHECKPOINT_PREFIX,
+                save_replay_buffer=save_replay_buffer,
+                save_vecnormalize=True,
+                timing_fn=world_model_timing,
                 verbose=verbose,
             )
         )
