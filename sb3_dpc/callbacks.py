@@ -164,18 +164,22 @@ class DPCDynamicsCallback(BaseCallback):
         self.total_rollout_transitions = 0
         self.n_skipped_fits = 0
         self.kstep_errors: list[dict[str, float]] = []
-        self._last_fit_step: int | None = None
+        self._last_fit_step: int | None = None  # the schedule's: the step of the last due fit
+        self._model_fitted_step: int | None = None  # the model's: its last fit, a continued run's refill included
         #: due fits since training began, a continued run's included (:meth:`resume_schedule`): the k-step schedule
         self.fit_index = 0
         self._refill = False  # a continued run's model buffer starts empty: fit at the first chance, due or not
+        self._start_step = 0
 
     def schedule_state(self) -> dict[str, Any]:
         """
         What a continued run needs to keep this run's schedule (``SACDPC`` saves it with the agent): the step of the
-        last due fit, the due fits so far, and the rollout strategy's running statistics.
+        last due fit, the step the model was last fitted at, the due fits so far, and the rollout strategy's running
+        statistics.
         """
         return {
             "last_fit_step": self._last_fit_step,
+            "model_fitted_step": self._model_fitted_step,
             "fit_index": self.fit_index,
             "rollout_strategy": self.rollout_strategy.get_state(),
         }
@@ -185,9 +189,12 @@ class DPCDynamicsCallback(BaseCallback):
         Go on with a previous run's schedule (:meth:`schedule_state`): fits and k-step evaluations fall on the steps
         the run would have used uninterrupted. The model buffer is not saved with an agent, so the first rollout end
         from ``learning_starts`` with enough data fits and refills it even when no fit is due; that extra fit leaves
-        the schedule as it was.
+        the schedule as it was. A fit that fell due at the first rollout end stands for the uninterrupted run's,
+        at the step that run made it (the learn's first step, or one ``n_envs`` steps later, …), so later fits keep
+        that run's steps with any ``n_envs``.
         """
         self._last_fit_step = state["last_fit_step"]
+        self._model_fitted_step = state.get("model_fitted_step", self._last_fit_step)  # older zips: the due fit's
         self.fit_index = int(state["fit_index"])
         self.rollout_strategy.set_state(state["rollout_strategy"])
         self._refill = True
@@ -220,8 +227,26 @@ class DPCDynamicsCallback(BaseCallback):
         )
         buffer.attach_model_buffer(self.model_buffer)
 
+    def _on_training_start(self) -> None:
+        self._start_step = self.num_timesteps
+
     def _on_step(self) -> bool:
         return True
+
+    def _due_steps(self, last: int) -> list[int]:
+        """
+        The steps after ``last`` and up to now at which an uninterrupted run would have made its due fits: its rollout
+        ends from this ``learn``'s first step (a checkpoint is saved before its step's fit) ``n_envs`` steps apart,
+        each fit at the first of them ``model_train_freq`` past the previous one.
+        """
+        steps, n_envs = [], self.model.n_envs
+        while True:
+            behind = last + self.model_train_freq - self._start_step  # env steps from the learn's start to the next due
+            due = self._start_step + max(-(-behind // n_envs), 0) * n_envs
+            if due > self.num_timesteps:
+                return steps
+            steps.append(due)
+            last = due
 
     def epoch(self) -> int:
         """The schedule's epoch: whole ``epoch_length`` spans since ``learning_starts`` (MBPO counts its epochs from
@@ -253,20 +278,21 @@ class DPCDynamicsCallback(BaseCallback):
         buffer: ProxyReplayBuffer = self.model.replay_buffer
         if not self._enough_data(buffer):
             return
-        held_out = None
-        if due and self.oracle_env is not None and last is not None and (self.fit_index - 1) % self.kstep_eval_freq == 0:
-            # the model in use since the last fit, from the real states that arrived since (it was not fitted on them)
-            written = min((self.num_timesteps - last) // buffer.n_envs, buffer.buffer_size)
+        held_out, fitted = None, self._model_fitted_step
+        if due and self.oracle_env is not None and fitted is not None and (self.fit_index - 1) % self.kstep_eval_freq == 0:
+            # the model in use since its last fit, from the real states that arrived since (it was not fitted on them);
+            # a continued run without its replay buffer has only those
+            written = min((self.num_timesteps - fitted) // buffer.n_envs, buffer.size())
             held_out = self.kstep_interventional_error(buffer, self._rows_since(buffer, written))
         if held_out:
-            self.kstep_errors.append({"timesteps": self.num_timesteps, "model_fitted_at": last} | held_out)
+            self.kstep_errors.append({"timesteps": self.num_timesteps, "model_fitted_at": fitted} | held_out)
         if due:
-            self.fit_index += 1
-            if self._refill and last is not None:  # a continued run's first fit stands for the one due at its step
-                self._last_fit_step = last + (self.num_timesteps - last) // self.model_train_freq * self.model_train_freq
-            else:
-                self._last_fit_step = self.num_timesteps
+            # a continued run's first fit stands for the ones the uninterrupted run made by now (one, in practice)
+            due_steps = self._due_steps(last) if self._refill and last is not None else [self.num_timesteps]
+            self.fit_index += len(due_steps)
+            self._last_fit_step = due_steps[-1]
         self._refill = False
+        self._model_fitted_step = self.num_timesteps
         real = buffer.real_transitions()
         start = time.perf_counter()
         stats = self.world_model.fit(real, **self.fit_kwargs)

@@ -505,7 +505,8 @@ def test_a_continued_run_keeps_the_schedule_and_the_models_state(tmp_path) -> No
     steps = [(entry["timesteps"], entry["model_fitted_at"]) for entry in agent.dynamics_callback.kstep_errors]
     assert steps == [(200, 100), (400, 300), (600, 500)]
     continued = loaded.dynamics_callback
-    assert [(entry["timesteps"], entry["model_fitted_at"]) for entry in continued.kstep_errors] == steps[1:]
+    # the same evaluation steps; the model each scores is the one fitted last (the refill at 301 stands for 300)
+    assert [(entry["timesteps"], entry["model_fitted_at"]) for entry in continued.kstep_errors] == [(400, 301), (600, 500)]
     assert continued.n_fits == 4 and continued.schedule_state()["last_fit_step"] == 600 and continued.fit_index == 6
     assert "reference_kstep_error_1" in continued.kstep_errors[0]
 
@@ -516,6 +517,56 @@ def test_a_continued_run_keeps_the_schedule_and_the_models_state(tmp_path) -> No
     save_to_zip_file(tmp_path / "older.zip", data=data, params=older, pytorch_variables=variables)
     old = SACDPC.load(tmp_path / "older.zip", env=env, oracle_env=gym.make(LINEAR_ENV_ID), device="cpu")
     assert not old.world_model.optimizer.state_dict()["state"] and old.critic.optimizer.state_dict()["state"]
+
+
+def _kstep_run(tmp_path, n_envs: int, save_freq: int, steps: int) -> SACDPC:
+    """A sac-dpc run on the analytic env scoring its model before every fit, checkpointed every ``save_freq`` calls."""
+    env = make_vec_env(LINEAR_ENV_ID, n_envs=n_envs, seed=0)
+    agent = SACDPC("MlpPolicy", env, world_model="naive", oracle_env=gym.make(LINEAR_ENV_ID), seed=0, device="cpu",
+                   kstep_eval_freq=1, **TINY_AGENT)  # fmt: skip
+    return agent.learn(steps, callback=CheckpointCallback(save_freq, str(tmp_path), save_replay_buffer=True))
+
+
+def _continue_from(tmp_path, steps: int, n_envs: int = 1, with_buffer: bool = True) -> DPCDynamicsCallback:
+    env = make_vec_env(LINEAR_ENV_ID, n_envs=n_envs, seed=1)
+    loaded = SACDPC.load(tmp_path / f"rl_model_{steps}_steps.zip", env=env, oracle_env=gym.make(LINEAR_ENV_ID), device="cpu")
+    if with_buffer:
+        loaded.load_replay_buffer(tmp_path / f"rl_model_replay_buffer_{steps}_steps.pkl")
+    return loaded
+
+
+def test_a_continued_runs_fits_keep_the_uninterrupted_steps_with_several_envs(tmp_path) -> None:
+    th.set_num_threads(1)
+    # 3 envs: rollout ends every 3 steps, fits at 102, 204, 306, 408, 510 (each the first step 100 past the last)
+    agent = _kstep_run(tmp_path, n_envs=3, save_freq=68, steps=510)  # a checkpoint at 204, before that step's fit
+    uninterrupted = [entry["timesteps"] for entry in agent.dynamics_callback.kstep_errors]
+    assert uninterrupted == [204, 306, 408, 510]
+    loaded = _continue_from(tmp_path, 204, n_envs=3)
+    loaded.learn(306, reset_num_timesteps=False)
+    continued = loaded.dynamics_callback
+    # the fit due at 204 is made at the first rollout end, 207; the next ones fall where the uninterrupted run's did
+    assert [entry["timesteps"] for entry in continued.kstep_errors] == [207, 306, 408, 510]
+    assert continued.schedule_state()["last_fit_step"] == 510 and continued.fit_index == agent.dynamics_callback.fit_index
+
+
+def test_a_continued_run_scores_its_model_only_on_states_it_was_not_fitted_on(tmp_path) -> None:
+    th.set_num_threads(1)
+    _kstep_run(tmp_path, n_envs=1, save_freq=350, steps=400)  # a checkpoint at 350, between the fits at 300 and 400
+    loaded = _continue_from(tmp_path, 350)
+    loaded.learn(50, reset_num_timesteps=False)
+    # the refill at 351 fitted the model on the states up to 350: the evaluation at 400 scores it on those since
+    assert [(entry["timesteps"], entry["model_fitted_at"]) for entry in loaded.dynamics_callback.kstep_errors] == [(400, 351)]
+
+
+def test_a_continued_run_without_its_replay_buffer_scores_the_rows_it_has(tmp_path) -> None:
+    th.set_num_threads(1)
+    _kstep_run(tmp_path, n_envs=1, save_freq=300, steps=300)  # a checkpoint at 300, before that step's fit
+    loaded = _continue_from(tmp_path, 300, with_buffer=False)
+    loaded.learn(100, reset_num_timesteps=False)
+    callback = loaded.dynamics_callback
+    # 1-3 rows are too few to fit; at 304 the fit due at 300 is made, the model fitted at 200 scored on the 4 new rows
+    assert callback.n_skipped_fits == 3 and callback.kstep_errors[0]["timesteps"] == 304
+    assert callback.kstep_errors[0]["model_fitted_at"] == 200 and np.isfinite(callback.kstep_errors[0]["kstep_error_1"])
 
 
 def _model_buffer_after(agent: SACDPC, steps: int) -> np.ndarray:

@@ -436,7 +436,16 @@ def test_interrupted_cell_with_checkpoints_continues_from_its_latest(tmp_path, m
     staged_best = first.path / ".partial"  # killed while writing a new best model
     staged_best.mkdir()
     (staged_best / "best_model.zip").write_bytes(b"PK\x03")
-    assert resume_point(folder) == (first, 500) and not stale.exists() and not staged_best.exists()
+    staged_normalize = first.params_dir / ".vecnormalize.partial.pkl"
+    staged_normalize.write_bytes(b"half")
+    # killed between a checkpoint's moves: its replay buffer and timing landed, its agent zip (moved last) did not
+    orphans = [first.checkpoint_file(600, "replay_buffer_", "pkl"), first.checkpoint_file(600, "timing_", "json")]
+    for orphan in orphans:
+        orphan.write_bytes(b"{}")
+    kept = [first.checkpoint_file(500), *first.companion_files(first.checkpoint_file(500))[:1]]
+    assert resume_point(folder) == (first, 500)
+    assert not any(path.exists() for path in [stale, staged_best, staged_normalize, *orphans])
+    assert all(path.exists() for path in kept)
     # a checkpoint whose last evaluation due (400) is missing is passed over: here no earlier one keeps its buffer
     evaluations = first.path / "evaluations.npz"
     saved = evaluations.read_bytes()
@@ -447,13 +456,16 @@ def test_interrupted_cell_with_checkpoints_continues_from_its_latest(tmp_path, m
     evaluations.write_bytes(saved)
     # a checkpoint that does not load (a crash mid-write) is set aside, and the next attempt goes back further
     checkpoint = first.checkpoint_file(500)
-    agent_bytes = checkpoint.read_bytes()
+    files = [checkpoint, first.checkpoint_file(500, "replay_buffer_", "pkl"), first.checkpoint_file(500, "timing_", "json")]
+    saved_files = {path: path.read_bytes() for path in files}
     checkpoint.write_bytes(b"not a zip")
     failed = execute_cell(cell, tmp_path)
     assert failed["status"] == "failed" and "rl_model_500_steps.zip.unloadable" in failed["error"]
     assert resume_point(folder) == (first, 400)
+    assert not files[1].exists()  # the set-aside checkpoint's companions go with it
     checkpoint.with_name(checkpoint.name + ".unloadable").unlink()
-    checkpoint.write_bytes(agent_bytes)
+    for path, content in saved_files.items():
+        path.write_bytes(content)
 
     (row,) = run_sweep([cell], tmp_path, workers=1, progress=False)  # the same cell, run again
     assert row["status"] == "done" and row["continued_from"] == 500 and row["run"].endswith(f"{LINEAR}_2")
@@ -472,9 +484,9 @@ def test_interrupted_cell_with_checkpoints_continues_from_its_latest(tmp_path, m
     assert first_timing["kstep_errors"] and all(entry["timesteps"] <= 500 for entry in first_timing["kstep_errors"])
     assert timing["kstep_errors"] == first_timing["kstep_errors"] + second_timing["kstep_errors"]
     # the uninterrupted run's schedule (fits every 100 steps, an evaluation before every second): to 400 in the first
-    # run's checkpoint, then at 600 (the fit due at 500 is the continued run's first, made at 501)
+    # run's checkpoint, then at 600 (the fit due at 500 is the continued run's first, made at 501: the model scored)
     measured = [(entry["timesteps"], entry["model_fitted_at"]) for entry in timing["kstep_errors"]]
-    assert measured == [(200, 100), (400, 300), (600, 500)]
+    assert measured == [(200, 100), (400, 300), (600, 501)]
     assert timing["model_fits"] == first_timing["model_fits"] + second_timing["model_fits"]
     # the continued run started from the checkpoint's agent and replay buffer, not empty ones: the checkpoint at 500
     # holds 499 transitions (SB3's CheckpointCallback runs before the step's transition is stored), 100 more since

@@ -29,7 +29,7 @@ import torch as th
 
 from sb3_dpc.utils import atomic_write_json
 from sb3_dpc.zoo.callbacks import PARTIAL
-from sb3_dpc.zoo.layout import RunFolder, checkpoint_steps
+from sb3_dpc.zoo.layout import CHECKPOINT_PREFIX, RunFolder, checkpoint_steps
 
 CELL_KINDS: tuple[str, ...] = ("train", "model_error")
 COMPLETE_FILE = "complete.json"
@@ -132,21 +132,38 @@ def _usable_checkpoint(run: RunFolder) -> int | None:
     return None
 
 
+def _remove_stale_files(run: RunFolder) -> None:
+    """
+    Remove what a run killed while writing left (no process writes there now): staged files (``.<name>.partial<suffix>``,
+    the best model's ``.partial/`` folder, ``*.tmp``) and a checkpoint's companions (replay buffer, timing,
+    VecNormalize) whose agent zip, moved into place last, never landed.
+    """
+    staged = [run.path / PARTIAL]
+    for where in (run.path, run.params_dir):
+        staged += [*where.glob(f".*{PARTIAL}*"), *where.glob("*.tmp")]
+    for kind, extension in (("replay_buffer_", "pkl"), ("timing_", "json"), ("vecnormalize_", "pkl")):
+        for companion in run.path.glob(f"{CHECKPOINT_PREFIX}_{kind}*_steps.{extension}"):
+            steps = companion.name.removeprefix(f"{CHECKPOINT_PREFIX}_{kind}").removesuffix(f"_steps.{extension}")
+            if steps.isdigit() and not run.checkpoint_file(int(steps)).exists():
+                staged.append(companion)
+    for stale in staged:
+        if stale.is_dir():
+            shutil.rmtree(stale)
+        elif stale.exists():
+            stale.unlink()
+
+
 def resume_point(folder: Path) -> tuple[RunFolder, int] | None:
     """
     Where an interrupted training cell continues: the latest run of its chain with a usable checkpoint and that
     checkpoint's step; the runs after it (interrupted before any checkpoint of their own) are removed. A chain whose
     last run finished (the cell was stopped before writing its row) gives that run and its last step: nothing is left
-    to train. ``None`` when no run has a checkpoint to continue from (the cell starts again). Staged files a killed
-    run left (``.<name>.partial<suffix>``, the best model's ``.partial/`` folder) are removed.
+    to train. ``None`` when no run has a checkpoint to continue from (the cell starts again). What a run killed while
+    writing left is removed (:func:`_remove_stale_files`).
     """
     runs = run_chain(folder)
-    for run in runs:  # staged files of a run killed while writing them (no process writes here now)
-        for stale in [*run.path.glob(f".*{PARTIAL}*"), *run.path.glob(PARTIAL)]:
-            if stale.is_dir():
-                shutil.rmtree(stale)
-            else:
-                stale.unlink()
+    for run in runs:
+        _remove_stale_files(run)
     if runs and runs[-1].config_file.exists() and _finished(runs[-1]):
         return runs[-1], _planned_end(runs[-1])
     for index in reversed(range(len(runs))):
