@@ -21,6 +21,7 @@ import numpy as np
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import TrainFrequencyUnit
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_dpc.buffers import ProxyReplayBuffer, RetainedReplayBuffer
@@ -170,6 +171,10 @@ class DPCDynamicsCallback(BaseCallback):
         self.fit_index = 0
         self._refill = False  # a continued run's model buffer starts empty: fit at the first chance, due or not
         self._start_step = 0
+        # between a step's callbacks and its rollout end: the step's transition is not stored yet (an agent saved by a
+        # checkpoint callback then lacks it, and so does the replay buffer saved with it)
+        self._mid_step = False
+        self._resumed_without_a_row = False
 
     def schedule_state(self) -> dict[str, Any]:
         """
@@ -182,6 +187,7 @@ class DPCDynamicsCallback(BaseCallback):
             "model_fitted_step": self._model_fitted_step,
             "fit_index": self.fit_index,
             "rollout_strategy": self.rollout_strategy.get_state(),
+            "saved_mid_step": self._mid_step,
         }
 
     def resume_schedule(self, state: dict[str, Any]) -> None:
@@ -195,6 +201,7 @@ class DPCDynamicsCallback(BaseCallback):
         """
         self._last_fit_step = state["last_fit_step"]
         self._model_fitted_step = state.get("model_fitted_step", self._last_fit_step)  # older zips: the due fit's
+        self._resumed_without_a_row = bool(state.get("saved_mid_step", False))
         self.fit_index = int(state["fit_index"])
         self.rollout_strategy.set_state(state["rollout_strategy"])
         self._refill = True
@@ -231,18 +238,23 @@ class DPCDynamicsCallback(BaseCallback):
         self._start_step = self.num_timesteps
 
     def _on_step(self) -> bool:
+        self._mid_step = True
         return True
 
     def _due_steps(self, last: int) -> list[int]:
         """
         The steps after ``last`` and up to now at which an uninterrupted run would have made its due fits: its rollout
-        ends from this ``learn``'s first step (a checkpoint is saved before its step's fit) ``n_envs`` steps apart,
-        each fit at the first of them ``model_train_freq`` past the previous one.
+        ends from this ``learn``'s first step (a checkpoint is saved before its step's fit) ``n_envs`` × ``train_freq``
+        steps apart, each fit at the first of them ``model_train_freq`` past the previous one. With a ``train_freq``
+        in episodes the rollout ends are not on a grid: the fit stands for one at the current step.
         """
-        steps, n_envs = [], self.model.n_envs
+        train_freq = self.model.train_freq
+        if train_freq.unit != TrainFrequencyUnit.STEP:
+            return [self.num_timesteps]
+        steps, stride = [], self.model.n_envs * train_freq.frequency
         while True:
             behind = last + self.model_train_freq - self._start_step  # env steps from the learn's start to the next due
-            due = self._start_step + max(-(-behind // n_envs), 0) * n_envs
+            due = self._start_step + max(-(-behind // stride), 0) * stride
             if due > self.num_timesteps:
                 return steps
             steps.append(due)
@@ -271,6 +283,7 @@ class DPCDynamicsCallback(BaseCallback):
         return False
 
     def _on_rollout_end(self) -> None:
+        self._mid_step = False
         last = self._last_fit_step
         due = last is None or self.num_timesteps - last >= self.model_train_freq
         if self.num_timesteps < self.learning_starts or not (due or self._refill):
@@ -281,8 +294,10 @@ class DPCDynamicsCallback(BaseCallback):
         held_out, fitted = None, self._model_fitted_step
         if due and self.oracle_env is not None and fitted is not None and (self.fit_index - 1) % self.kstep_eval_freq == 0:
             # the model in use since its last fit, from the real states that arrived since (it was not fitted on them);
-            # a continued run without its replay buffer has only those
-            written = min((self.num_timesteps - fitted) // buffer.n_envs, buffer.size())
+            # a continued run without its replay buffer has only those, one from a checkpoint lacks that step's
+            written = (self.num_timesteps - fitted) // buffer.n_envs
+            written -= int(self._resumed_without_a_row and fitted < self._start_step)
+            written = min(written, buffer.size())
             held_out = self.kstep_interventional_error(buffer, self._rows_since(buffer, written))
         if held_out:
             self.kstep_errors.append({"timesteps": self.num_timesteps, "model_fitted_at": fitted} | held_out)

@@ -535,27 +535,57 @@ def _continue_from(tmp_path, steps: int, n_envs: int = 1, with_buffer: bool = Tr
     return loaded
 
 
-def test_a_continued_runs_fits_keep_the_uninterrupted_steps_with_several_envs(tmp_path) -> None:
+@pytest.mark.parametrize(("save_freq", "continued_fits"), [(68, [207, 306, 408, 510]), (101, [306, 408, 510])])
+def test_a_continued_runs_fits_keep_the_uninterrupted_steps_with_several_envs(save_freq, continued_fits, tmp_path) -> None:
     th.set_num_threads(1)
     # 3 envs: rollout ends every 3 steps, fits at 102, 204, 306, 408, 510 (each the first step 100 past the last)
-    agent = _kstep_run(tmp_path, n_envs=3, save_freq=68, steps=510)  # a checkpoint at 204, before that step's fit
+    agent = _kstep_run(tmp_path, n_envs=3, save_freq=save_freq, steps=510)
     uninterrupted = [entry["timesteps"] for entry in agent.dynamics_callback.kstep_errors]
     assert uninterrupted == [204, 306, 408, 510]
-    loaded = _continue_from(tmp_path, 204, n_envs=3)
-    loaded.learn(306, reset_num_timesteps=False)
+    checkpoint = 3 * save_freq
+    loaded = _continue_from(tmp_path, checkpoint, n_envs=3)
+    loaded.learn(510 - checkpoint, reset_num_timesteps=False)
     continued = loaded.dynamics_callback
-    # the fit due at 204 is made at the first rollout end, 207; the next ones fall where the uninterrupted run's did
-    assert [entry["timesteps"] for entry in continued.kstep_errors] == [207, 306, 408, 510]
+    # from 204 (saved before that step's fit) the fit due there is made at the first rollout end, 207; from 303 the
+    # first rollout end, 306, is the uninterrupted run's fit step; the later fits fall where that run's did
+    assert [entry["timesteps"] for entry in continued.kstep_errors] == continued_fits
     assert continued.schedule_state()["last_fit_step"] == 510 and continued.fit_index == agent.dynamics_callback.fit_index
 
 
-def test_a_continued_run_scores_its_model_only_on_states_it_was_not_fitted_on(tmp_path) -> None:
+def _scored_rows(monkeypatch) -> list[int]:
+    """The number of start-state rows each k-step evaluation of the loop draws from."""
+    counts = []
+    rows_since = DPCDynamicsCallback._rows_since
+
+    def counting(buffer, written):
+        counts.append(written)
+        return rows_since(buffer, written)
+
+    monkeypatch.setattr(DPCDynamicsCallback, "_rows_since", staticmethod(counting))
+    return counts
+
+
+def test_a_continued_run_scores_its_model_only_on_states_it_was_not_fitted_on(tmp_path, monkeypatch) -> None:
+    th.set_num_threads(1)
+    _kstep_run(tmp_path, n_envs=1, save_freq=100, steps=400)  # checkpoints before the fits at 100, …, 400
+    counts = _scored_rows(monkeypatch)
+    loaded = _continue_from(tmp_path, 300)
+    loaded.learn(100, reset_num_timesteps=False)
+    # the fit due at 300 is made at 301 and scores the model fitted at 200 on the states since: 201 … 299 and 301 (the
+    # checkpoint's buffer lacks step 300's), 100 rows, not 101; then the refilled model from 302 … 400
+    entries = [(entry["timesteps"], entry["model_fitted_at"]) for entry in loaded.dynamics_callback.kstep_errors]
+    assert entries == [(301, 200), (400, 301)] and counts == [100, 99]
+
+
+def test_an_off_grid_continuation_scores_the_refilled_model_on_later_states(tmp_path, monkeypatch) -> None:
     th.set_num_threads(1)
     _kstep_run(tmp_path, n_envs=1, save_freq=350, steps=400)  # a checkpoint at 350, between the fits at 300 and 400
+    counts = _scored_rows(monkeypatch)
     loaded = _continue_from(tmp_path, 350)
     loaded.learn(50, reset_num_timesteps=False)
     # the refill at 351 fitted the model on the states up to 350: the evaluation at 400 scores it on those since
     assert [(entry["timesteps"], entry["model_fitted_at"]) for entry in loaded.dynamics_callback.kstep_errors] == [(400, 351)]
+    assert counts == [49]
 
 
 def test_a_continued_run_without_its_replay_buffer_scores_the_rows_it_has(tmp_path) -> None:
@@ -567,6 +597,7 @@ def test_a_continued_run_without_its_replay_buffer_scores_the_rows_it_has(tmp_pa
     # 1-3 rows are too few to fit; at 304 the fit due at 300 is made, the model fitted at 200 scored on the 4 new rows
     assert callback.n_skipped_fits == 3 and callback.kstep_errors[0]["timesteps"] == 304
     assert callback.kstep_errors[0]["model_fitted_at"] == 200 and np.isfinite(callback.kstep_errors[0]["kstep_error_1"])
+    assert callback.schedule_state()["last_fit_step"] == 400 and callback.fit_index == 4  # 100, 200, 300 (at 304), 400
 
 
 def _model_buffer_after(agent: SACDPC, steps: int) -> np.ndarray:
