@@ -29,7 +29,7 @@ import torch as th
 
 from sb3_dpc.utils import atomic_write_json
 from sb3_dpc.zoo.callbacks import PARTIAL
-from sb3_dpc.zoo.layout import CHECKPOINT_PREFIX, RunFolder, checkpoint_steps
+from sb3_dpc.zoo.layout import CHECKPOINT_PREFIX, RunFolder, checkpoint_steps, companion_steps
 
 CELL_KINDS: tuple[str, ...] = ("train", "model_error")
 COMPLETE_FILE = "complete.json"
@@ -141,11 +141,10 @@ def _remove_stale_files(run: RunFolder) -> None:
     staged = [run.path / PARTIAL]
     for where in (run.path, run.params_dir):
         staged += [*where.glob(f".*{PARTIAL}*"), *where.glob("*.tmp")]
-    for kind, extension in (("replay_buffer_", "pkl"), ("timing_", "json"), ("vecnormalize_", "pkl")):
-        for companion in run.path.glob(f"{CHECKPOINT_PREFIX}_{kind}*_steps.{extension}"):
-            steps = companion.name.removeprefix(f"{CHECKPOINT_PREFIX}_{kind}").removesuffix(f"_steps.{extension}")
-            if steps.isdigit() and not run.checkpoint_file(int(steps)).exists():
-                staged.append(companion)
+    for companion in run.path.glob(f"{CHECKPOINT_PREFIX}_*_steps.*"):
+        steps = companion_steps(companion)
+        if steps is not None and not run.checkpoint_file(steps).exists():
+            staged.append(companion)
     for stale in staged:
         if stale.is_dir():
             shutil.rmtree(stale)

@@ -46,6 +46,15 @@ def checkpoint_steps(agent_zip: str | os.PathLike[str]) -> int | None:
     return None if match is None else int(match.group(1))
 
 
+_COMPANION = re.compile(rf"{CHECKPOINT_PREFIX}_(?:replay_buffer|timing|vecnormalize)_(\d+)_steps\.(?:pkl|json)")
+
+
+def companion_steps(path: str | os.PathLike[str]) -> int | None:
+    """The env step of a checkpoint's companion file (replay buffer, timing, VecNormalize), ``None`` for any other."""
+    match = _COMPANION.fullmatch(Path(path).name)
+    return None if match is None else int(match.group(1))
+
+
 def tb_log_name(algo: str) -> str:
     """The tensorboard run name of an algo (``sac`` -> ``SAC`` as in the zoo, ``sac-dpc`` -> ``SAC-DPC``)."""
     return algo.upper()
