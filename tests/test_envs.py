@@ -225,8 +225,10 @@ def test_termination_fn_disabled_and_never() -> None:
     env = gym.make(env_id_for("Hopper"), terminate_when_unhealthy=False)
     obs = np.zeros((4, 11))
     assert not env.unwrapped.termination_fn(obs, np.zeros((4, 3)), obs).any()
-    cheetah = gym.make(env_id_for("HalfCheetah")).unwrapped
-    assert cheetah.termination_fn(np.zeros((2, 17)), np.zeros((2, 6)), np.full((2, 17), 1e6)).shape == (2,)
+    for task, obs_dim, act_dim in (("HalfCheetah", 17, 6), ("Swimmer", 8, 2)):  # episodes end by time-out only
+        done = gym.make(env_id_for(task)).unwrapped.termination_fn(np.zeros((2, obs_dim)), np.zeros((2, act_dim)),
+                                                                   np.full((2, obs_dim), 1e6))  # fmt: skip
+        assert done.shape == (2,) and not done.any()
 
 
 @pytest.mark.parametrize("effect", ["velocity", "all"])
@@ -247,7 +249,7 @@ def test_state_effect_moves_the_documented_coordinates(effect: str) -> None:
 @pytest.mark.parametrize(
     ("task", "actuated"), [("HalfCheetah", slice(11, 17)), ("Hopper", slice(8, 11)), ("Swimmer", slice(6, 8))]
 )
-@pytest.mark.parametrize("confounder_dim", [None, 2])
+@pytest.mark.parametrize("confounder_dim", [None, 5])  # 5: no task has 5 actions (a non-square reflex matrix)
 def test_actuated_velocity_lands_on_the_actuated_joints(task: str, actuated: slice, confounder_dim: int | None) -> None:
     """c sigma_j [M U]_j on each actuated joint's velocity; positions and the root's velocities untouched."""
     env = gym.make(env_id_for(task), action_confounding=0.0, state_confounding=0.7, confounder_dim=confounder_dim).unwrapped
@@ -288,16 +290,15 @@ def test_proxy_noise_scales_only_the_proxies_noise(structure: str) -> None:
     for noise in (None, 0.0, 0.3):
         process = ConfoundingProcess(structure, action_dim=3, proxy_noise=noise)
         draws[noise] = [process.draw(np.random.default_rng(5)) for _ in range(1)][0]
-    default_z = 0.08 if structure == "complex" else 0.05
+    default_z, default_w = (0.08, 0.07) if structure == "complex" else (0.05, 0.05)
     base = draws[0.0]
-    for noise, draw in draws.items():
+    for draw in draws.values():
         np.testing.assert_array_equal(draw.confounder, base.confounder)  # the same U
-        sigma = default_z if noise is None else noise
-        z_noise = draw.proxy_z - base.proxy_z
-        if sigma > 0:
-            np.testing.assert_allclose(z_noise / sigma, (draws[0.3].proxy_z - base.proxy_z) / 0.3, rtol=1e-9)
-        assert np.all(np.abs(draw.proxy_w - base.proxy_w) <= 5 * max(sigma, 0.07) + 1e-12)
-    assert not np.allclose(draws[0.3].proxy_w, base.proxy_w)
+    for key, default in (("proxy_z", default_z), ("proxy_w", default_w)):
+        # each proxy's noise is proxy_noise (or the seed's default) times the same standard normal draw
+        unit_noise = (getattr(draws[0.3], key) - getattr(base, key)) / 0.3
+        assert np.abs(unit_noise).max() > 0.1
+        np.testing.assert_allclose((getattr(draws[None], key) - getattr(base, key)) / default, unit_noise, rtol=1e-9)
     # the env passes it through, and the stronger noise makes W less informative about the reflex
     weak = rollout(gym.make(LINEAR_ENV_ID, proxy_noise=1.0), 2000, seed=0)
     strong = rollout(gym.make(LINEAR_ENV_ID), 2000, seed=0)
@@ -361,3 +362,16 @@ def test_sim_state_from_another_task_is_rejected() -> None:
         walker.interventional_mean(info["sim_state"], np.zeros((2, 2)))
     with pytest.raises(ValueError, match="does not belong"):
         ConfoundedLinearEnv().set_sim_state(info["sim_state"])
+
+
+@pytest.mark.parametrize("env_id", [LINEAR_ENV_ID, env_id_for("Hopper")])
+def test_demo_sees_the_confounding_and_its_absence(env_id: str, capsys) -> None:
+    """corr(executed action, confounder displacement) is large under the reflex and vanishes at kappa = 0."""
+    from sb3_dpc.envs import demo
+
+    confounded, intervened = (demo.run_demo(env_id, 1000, 0, action_confounding=k) for k in (1.0, 0.0))
+    assert confounded["corr_action_displacement"] > 0.5 and confounded["mean_reflex"] > 0.3
+    assert abs(intervened["corr_action_displacement"]) < 0.1 and intervened["mean_reflex"] == 0.0
+    assert confounded["episodes"] >= 1 and np.isfinite(confounded["mean_return"])
+    assert demo.main(["--env", "Linear", "--n-steps", "200"]) == 0
+    assert "outcome channel:" in capsys.readouterr().out

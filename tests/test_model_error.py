@@ -110,12 +110,13 @@ def test_model_error_cli_writes_rows_and_table(tmp_path) -> None:
     assert len(plain) == 4 * 2 * 2
     assert set(plain[0]) >= {"task", "confounding", "model", "n_steps", "horizon", "seed", "mse", "fit_seconds"}
     assert {r["model"] for r in rows} == {"naive", "adjusted", "dpc", "oracle"}
-    assert all(np.isfinite(r["mse"]) and r["mse"] >= 0 for r in plain)
+    assert all(np.isfinite(r["mse"]) and r["mse"] > 0 for r in plain)  # a learnt model is never exact
     table = out_md.read_text()
     assert table.startswith("Command: `python -m sb3_dpc.model_error") and "| naive | 300 (1) |" in table
     assert "| perfect model (floor) | 300 (1) |" in table and "| adjusted | 300 (1) |" in table
     assert "(DPC / adjusted in brackets)" in table
-    assert all(r["protocol"] == "monte_carlo" and r["truth_floor"] > 0 and r["mse_standardised"] >= 0 for r in plain)
+    assert all(r["protocol"] == "monte_carlo" and r["truth_floor"] > 0 and r["mse_standardised"] > 0 for r in plain)
+    assert all(not np.isclose(r["mse_standardised"], r["mse"], rtol=1e-3) for r in plain)  # the states' std is not 1
 
 
 @pytest.mark.parametrize(
@@ -237,3 +238,22 @@ def test_markdown_report_counts_the_cells_dpc_wins_and_lists_reward_errors() -> 
     assert "| 1000 (1) | 0.50 / 0.67 | 3.00 |" in text  # ratio / share of (naive - oracle) removed; B has no oracle
     assert "DPC below naive in 1 of 2 cells (50 %)." in text
     assert "| dpc | 1000 (1) | 0.25 | 0.75 |" in text
+
+
+def test_rollout_figure_draws_the_three_rollout_bands(tmp_path, capsys) -> None:
+    from matplotlib.image import imread
+
+    from sb3_dpc import rollout_figure
+
+    out = tmp_path / "rollouts.png"
+    argv = ["--task", "Linear", "--n-steps", "300", "--horizon", "3", "--rollouts", "5", "--episode-length", "20",
+            "--coordinate", "0", "--model-kwargs", "ensemble_size:2", "n_elites:1", "hidden_sizes:[8]",
+            "weight_decays:[0,0]", "max_epochs:2", "--out", str(out)]  # fmt: skip
+    assert rollout_figure.main(argv) == 0
+    assert f"wrote {out}" in capsys.readouterr().out
+    image = imread(out)
+    assert image.shape[:2] == (480, 840) and image.std() > 0.05  # 7 x 4 inches at 120 dpi, not blank
+    assert not list(tmp_path.glob("*.tmp.png"))
+    with pytest.raises(SystemExit) as exit_info:
+        rollout_figure.main([*argv[:8], "--coordinate", "3", "--out", str(out)])
+    assert exit_info.value.code == 2 and "--coordinate must be in [0, 3)" in capsys.readouterr().err

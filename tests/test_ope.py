@@ -244,8 +244,10 @@ def test_estimators_are_seeded_and_take_any_policy(name: str, synthetic_csv: Pat
     values = make_estimator(name, seed=1, **TINY).estimate(data, policies)
     assert values == make_estimator(name, seed=1, **TINY).estimate(data, policies)
     assert all(np.isfinite(value) for value in values.values())
-    if name in ("ols", "p2sls", "vanilla", "dpc"):
-        # plug-in estimators are linear in the policy
+    if name not in ("ols", "p2sls"):  # the fitted (neural) estimators draw from their seed
+        assert values != make_estimator(name, seed=2, **TINY).estimate(data, policies)
+    if name in ("ols", "p2sls", "vanilla", "dpc", "pci"):
+        # plug-in estimators, and PCI's (1 - p) h0 + p h1 + pi(A | x) correction, are linear in the policy
         assert values["coin"] == pytest.approx((values["always"] + values["never"]) / 2, abs=1e-4)
 
 
@@ -469,6 +471,7 @@ def test_cli_end_to_end(synthetic_csv: Path, tmp_path: Path) -> None:
 def test_cli_rejects_bad_arguments(
     extra: list[str], message: str, synthetic_csv: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as exit_info:
         main(["--data", str(synthetic_csv), "--runs", "2", *extra])
+    assert exit_info.value.code == 2
     assert message in capsys.readouterr().err

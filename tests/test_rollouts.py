@@ -114,6 +114,24 @@ def test_geometric_jsd_matches_its_definition(alpha: float) -> None:
     np.testing.assert_allclose(pairwise_geometric_jsd(mean, var), [2 * pair / 3], rtol=1e-12)
 
 
+def test_m2ac_stores_a_kept_terminal_transition_once_as_done() -> None:
+    """The least uncertain rows (ids 0-4) end at step 0: kept there with done = True, never stepped again."""
+    n_rows, horizon = 50, 4
+    model = DisagreementModel(lambda ids, steps: 0.1 * np.where(steps % 2 == 0, ids, n_rows - ids))
+
+    def termination_fn(obs, action, next_obs):
+        return (obs[:, 0] < 5) & (obs[:, 2] == 0)
+
+    result, buffer = _run(M2ACRollout(horizon=horizon, penalty_coef=1e-3), model, n_rows, termination_fn)
+    ids, steps, _, dones = _stored(buffer)
+    first = steps == 0
+    assert sorted(ids[first]) == list(range(20))  # int(50 * 4 / 10) least uncertain at step 0
+    np.testing.assert_array_equal(dones[first], ids[first] < 5)
+    assert not dones[~first].any() and not np.isin(ids[~first], range(5)).any()
+    assert sorted(ids[steps == 1]) == list(range(37, 50))  # int(45 * 3 / 10) of the 45 left, ranking reversed
+    assert result.n_stored == len(ids)
+
+
 def test_m2ac_keep_rates() -> None:
     assert keep_ratio(0, 1) == 0.5
     assert [keep_ratio(h, 4) for h in range(4)] == [0.4, 0.3, 0.2, 0.1]

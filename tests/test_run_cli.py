@@ -194,7 +194,10 @@ def test_train_freq_with_a_unit_from_yaml_reaches_sb3(tmp_path) -> None:
 
 
 @pytest.mark.parametrize("argv, message", BAD_INPUT, ids=[" ".join(argv) for argv, _ in BAD_INPUT])
-def test_bad_input_is_one_line_with_status_2_and_no_run_folder(argv: list[str], message: str, tmp_path, capsys) -> None:
+def test_bad_input_is_one_line_with_status_2_and_no_run_folder(
+    argv: list[str], message: str, tmp_path, capsys, monkeypatch
+) -> None:
+    monkeypatch.chdir(tmp_path)  # a mode without -f would write under the working directory
     extra = [] if "--env" in argv or "--eval-only" in argv else ["--env", "Linear"]
     extra += [] if "--eval-only" in argv else ["-f", str(tmp_path / "logs")]  # flags a mode does not read are refused
     extra += [] if "--eval-only" in argv or "-optimize" in argv else ["--no-progress"]
@@ -204,7 +207,7 @@ def test_bad_input_is_one_line_with_status_2_and_no_run_folder(argv: list[str], 
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and err.startswith("sb3_dpc.run: error: ")
     assert message in err
-    assert not (tmp_path / "logs").exists()
+    assert not list(tmp_path.iterdir())
 
 
 def test_bad_config_file(tmp_path, capsys) -> None:

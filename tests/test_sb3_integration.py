@@ -89,7 +89,8 @@ def test_model_vec_env_termination_is_not_truncation() -> None:
     assert env.get_attr("render_mode") == [None] * 3 and env.env_is_wrapped(gym.Wrapper) == [False] * 3
 
 
-def _filled_buffer(n_envs: int) -> tuple[ProxyReplayBuffer, gym.Env]:
+def _filled_buffer(n_envs: int, infos_seen: list | None = None) -> tuple[ProxyReplayBuffer, gym.Env]:
+    """50 steps of ``n_envs`` Linear envs in a proxy buffer; ``infos_seen`` (if given) gets every step's infos."""
     vec = make_vec_env(LINEAR_ENV_ID, n_envs=n_envs, seed=0)
     buffer = ProxyReplayBuffer(400, vec.observation_space, vec.action_space, device="cpu", n_envs=n_envs)
     obs = vec.reset()
@@ -97,17 +98,22 @@ def _filled_buffer(n_envs: int) -> tuple[ProxyReplayBuffer, gym.Env]:
         actions = np.stack([vec.action_space.sample() for _ in range(n_envs)])
         next_obs, rewards, dones, infos = vec.step(actions)
         buffer.add(obs, next_obs, actions, rewards, dones, infos)
+        if infos_seen is not None:
+            infos_seen.append(copy.deepcopy(infos))
         obs = next_obs
     return buffer, vec
 
 
 @pytest.mark.parametrize("n_envs", [1, 2])
 def test_proxy_buffer_stores_applied_actions_and_proxies(n_envs: int) -> None:
-    buffer, _ = _filled_buffer(n_envs)
+    infos: list = []
+    buffer, _ = _filled_buffer(n_envs, infos)
     real = buffer.real_transitions()
     assert real.obs.shape == (50 * n_envs, 3) and real.proxy_w.shape == (50 * n_envs, 2)
     flat_policy_actions = buffer.actions[:50].reshape(-1, 2)
-    np.testing.assert_array_equal(real.action, buffer.extras["applied_action"][:50].reshape(-1, 2))
+    for key in ("applied_action", "proxy_w", "proxy_z"):  # what the env reported, step-major and env-minor
+        reported = np.stack([info[key] for step in infos for info in step])
+        np.testing.assert_array_equal(getattr(real, "action" if key == "applied_action" else key), reported)
     assert not np.allclose(real.action, flat_policy_actions)  # the reflex moved the executed action
     samples = buffer.sample_real(16)
     assert samples.proxy_w.shape == (16, 2) and samples.applied_actions.shape == (16, 2)
@@ -163,7 +169,7 @@ def test_sacdpc_end_to_end_on_linear(world_model: str, tmp_path) -> None:
     # the oracle error of the model fitted at 100 (200), from the states of steps 101-200 (201-300), before each refit
     errors = agent.dynamics_callback.kstep_errors
     assert [(e["timesteps"], e["model_fitted_at"]) for e in errors] == [(200, 100), (300, 200)]
-    assert all(np.isfinite(e["kstep_error_1"]) and e["kstep_error_1"] >= 0 for e in errors)
+    assert all(np.isfinite(e["kstep_error_1"]) and e["kstep_error_1"] > 0 for e in errors)
     buffer = agent.replay_buffer
     n = len(fitted[-1].action)
     np.testing.assert_array_equal(fitted[-1].action, buffer.extras["applied_action"][:n, 0])
@@ -314,10 +320,14 @@ def test_model_vec_env_vecenv_contract() -> None:
     with pytest.raises(ValueError, match="for all indices"):
         env.set_attr("max_episode_steps", 1, indices=[0])
     assert env.get_images() == [None] * 3 and env.render() is None
-    env.seed(3)
-    first = env.reset()
-    env.seed(3)
-    np.testing.assert_array_equal(env.reset(), first)
+    random_starts = ModelVecEnv(ShiftModel(), env.observation_space, env.action_space, 3,
+                                lambda n, rng: rng.normal(size=(n, 2)), max_episode_steps=2, seed=0)  # fmt: skip
+    resets = []
+    for seed in (3, 3, 4):
+        random_starts.seed(seed)
+        resets.append(random_starts.reset())
+    np.testing.assert_array_equal(resets[1], resets[0])  # the seed fixes the start states
+    assert not np.allclose(resets[2], resets[0])
 
 
 def test_readme_dpc_callback_with_plain_sac_runs(capsys) -> None:
@@ -622,12 +632,13 @@ def test_measuring_the_model_does_not_change_the_training_run() -> None:
 def test_a_continued_run_draws_new_rollout_randomness(monkeypatch: pytest.MonkeyPatch) -> None:
     """learn() builds a new callback each call; a continued run must not replay the first call's random stream."""
     th.set_num_threads(1)
-    seeds = []
+    seeds, first_draws = [], []
     original_init = DPCDynamicsCallback.__init__
 
     def init(self, *args, seed=None, **kwargs):
-        seeds.append(seed)
         original_init(self, *args, seed=seed, **kwargs)
+        seeds.append(seed)
+        first_draws.append(copy.deepcopy(self.rng).random(4))  # what its rollouts would draw first
 
     monkeypatch.setattr(DPCDynamicsCallback, "__init__", init)
     env = make_vec_env(LINEAR_ENV_ID, n_envs=1, seed=0)
@@ -635,6 +646,8 @@ def test_a_continued_run_draws_new_rollout_randomness(monkeypatch: pytest.Monkey
     agent.learn(100)
     agent.learn(100, reset_num_timesteps=False)
     assert seeds[0] == 0 and seeds[1] not in (None, 0)
+    assert not np.allclose(first_draws[1], first_draws[0])
+    np.testing.assert_array_equal(first_draws[0], np.random.default_rng(0).random(4))
 
 
 def test_an_env_without_a_termination_function_is_refused() -> None:

@@ -185,6 +185,51 @@ def test_enjoy_render_modes_of_the_video_and_the_evaluation() -> None:
         modes("ConfoundedLinear-v0", None, True)
 
 
+@pytest.fixture(scope="module")
+def pendulum_run(tmp_path_factory):
+    """A finished 200-step sac run on the confounded InvertedPendulum (a MuJoCo env that renders rgb_array)."""
+    th.set_num_threads(1)
+    tmp_path = tmp_path_factory.mktemp("pendulum")
+    assert run.main(_argv("InvertedPendulum", "sac", tmp_path, n=200)) == 0
+    return tmp_path / "logs" / "sac" / "ConfoundedInvertedPendulum-v0_1"
+
+
+def test_enjoy_writes_the_video_of_a_run(pendulum_run, tmp_path, monkeypatch, capsys) -> None:
+    """--video on a machine that renders (MuJoCo's renderer replaced by blank frames): an .mp4 of the asked length."""
+    from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
+
+    frames = []
+
+    def render(self):
+        frames.append(self.unwrapped.data.time)
+        return np.zeros((32, 32, 3), dtype=np.uint8)
+
+    monkeypatch.setattr(MujocoEnv, "render", render)
+    videos = tmp_path / "videos"
+    argv = ["--run", str(pendulum_run), "--video", str(videos), "--video-length", "12", "--n-episodes", "1", "--threads", "1"]
+    assert enjoy.main(argv) == 0
+    assert "video of 12 steps written to" in capsys.readouterr().out
+    (video,) = videos.glob("*.mp4")
+    assert video.name.startswith("sac-ConfoundedInvertedPendulum-v0_1") and video.stat().st_size > 0
+    assert len(frames) >= 12  # a frame per recorded step (and the check's first one)
+
+
+def test_enjoy_video_names_a_renderer_that_fails(pendulum_run, tmp_path, monkeypatch, capsys) -> None:
+    from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
+
+    def render(self):
+        raise RuntimeError("gladLoadGL error")  # what MuJoCo raises without an OpenGL context
+
+    monkeypatch.setattr(MujocoEnv, "render", render)
+    argv = ["--run", str(pendulum_run), "--video", str(tmp_path / "videos"), "--n-episodes", "1", "--threads", "1"]
+    with pytest.raises(SystemExit) as exit_info:
+        enjoy.main(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "cannot render ConfoundedInvertedPendulum-v0 on this machine (gladLoadGL error)" in err and "MUJOCO_GL=egl" in err
+    assert not (tmp_path / "videos").exists()
+
+
 @pytest.mark.slow
 def test_enjoy_records_a_video_where_the_machine_renders(tmp_path) -> None:
     th.set_num_threads(1)
@@ -194,11 +239,10 @@ def test_enjoy_records_a_video_where_the_machine_renders(tmp_path) -> None:
     headless = _module("sb3_dpc.enjoy", argv, MUJOCO_GL="glfw")
     assert headless.returncode == 2 and "cannot render ConfoundedInvertedPendulum-v0 on this machine" in headless.stderr
     result = _module("sb3_dpc.enjoy", argv, MUJOCO_GL="egl")
-    if result.returncode == 2:  # no EGL either: the same clear message
-        assert "cannot render" in result.stderr
-    else:
-        assert result.returncode == 0, result.stderr
-        assert list((tmp_path / "videos").glob("*.mp4"))
+    if result.returncode == 2 and "cannot render" in result.stderr:
+        pytest.skip("no EGL on this machine: the real renderer cannot be tested here")
+    assert result.returncode == 0, result.stderr
+    assert list((tmp_path / "videos").glob("*.mp4"))
 
 
 def test_optimize_shares_one_study_and_writes_the_best_yaml(tmp_path) -> None:
