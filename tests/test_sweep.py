@@ -309,6 +309,19 @@ def test_rliable_aggregation_of_synthetic_rows_gives_the_known_iqm(tmp_path) -> 
     text = (tmp_path / "report" / "report.md").read_text()
     assert "| sac-dpc | 8 | 200 | 3.50 [" in text and "- T-sac-seed9: failed: E" in text
     assert text.startswith("Sweep: `python -m sb3_dpc.sweep train ...`")
+    # the steadier endpoint: each run's evaluations are (final / 2, final), so their mean is 0.75 final
+    assert {a["algo"]: a["last_mean_iqm"] for a in entry["algos"]} == pytest.approx(
+        {"sac-dpc": 0.75 * 3.5, "sac-mbpo": 0.75 * -4.5, "sac-mbpo-oracle": 0.75 * 13.5}
+    )
+    assert entry["last_evaluations"] == 10 and "The mean of each run's last 10 evaluations" in text
+    assert "| sac-dpc | 2.62 [" in text
+    last = {(p["x"], p["y"]): p["probability"] for p in entry["probability_of_improvement_last_mean"]}
+    assert last == pytest.approx(improvement)  # a monotone map of every run's score keeps the ranks
+    write_report(tmp_path, reps=100, last_evaluations=1)  # the last evaluation alone: the final return
+    (entry,) = json.loads((tmp_path / "report" / "report.json").read_text())["groups"]
+    assert [a["last_mean_iqm"] for a in entry["algos"]] == pytest.approx([a["iqm"] for a in entry["algos"]])
+    with pytest.raises(ValueError, match="--last-evals must be >= 1"):
+        write_report(tmp_path, last_evaluations=0)
 
 
 def test_in_run_model_error_table_takes_the_evaluation_nearest_each_step(tmp_path) -> None:

@@ -29,6 +29,9 @@ HOST_PAIRS: tuple[tuple[str, str], ...] = (
     ("sac-dpc-macura", "sac-macura"),
 )
 
+#: evaluations averaged into the steadier endpoint score (:func:`last_mean_scores`)
+LAST_EVALUATIONS = 10
+
 #: (sac-dpc vs sac-mbpo, and vs the unconfounded reference), the comparisons the issue asks for
 DEFAULT_PAIRS: tuple[tuple[str, str], ...] = (("sac-dpc", "sac-mbpo"), ("sac-dpc", "sac-mbpo-oracle"))
 
@@ -89,6 +92,18 @@ def group_rows(rows: Sequence[dict[str, Any]]) -> tuple[list[Group], list[dict[s
 def final_scores(group: Group) -> dict[str, np.ndarray]:
     """``algo -> (n_seeds, 1)`` matrix of final deployed returns (rliable's runs × tasks)."""
     return {algo: np.array([[row["final_deployed_return"]] for row in runs]) for algo, runs in group.runs.items()}
+
+
+def last_mean_scores(group: Group, last: int = LAST_EVALUATIONS) -> dict[str, np.ndarray]:
+    """
+    ``algo -> (n_seeds, 1)`` matrix of each run's mean deployed return over its last ``last`` evaluations (all of them
+    where it has fewer): an endpoint less noisy than the last evaluation alone.
+    """
+    if last < 1:
+        raise ValueError(f"last must be >= 1 evaluation, got {last}")
+    return {
+        algo: np.array([[float(np.mean(row["deployed_return"][-last:]))] for row in runs]) for algo, runs in group.runs.items()
+    }
 
 
 def iqm_estimates(scores: dict[str, np.ndarray], reps: int = 2000, seed: int = 0) -> dict[str, tuple[float, float, float]]:

@@ -4,7 +4,8 @@ Every table and figure of a sweep, from its rows alone (``<sweep>/rows/*.json`` 
     python -m sb3_dpc.report results/sweeps/linear
 
 Training rows: ``report.md`` (per task: IQM of the final deployed return with stratified-bootstrap 95 % CIs, the
-probability of improvement of sac-dpc over sac-mbpo and over sac-mbpo-oracle, wall clock per env step, and the
+probability of improvement of sac-dpc over sac-mbpo and over sac-mbpo-oracle, both again on the mean of each run's
+last ``--last-evals`` evaluations, wall clock per env step, and the
 cells left out with why, the world model's error inside the runs at the Table 3 steps and averaged over each run
 with bridge / naive per host), ``report.json`` (the same numbers), ``learning_curves.png`` (IQM with 95 % CI bands) and
 ``performance_profiles.png``. Model-error rows: ``model_error.md`` (the tables of ``python -m sb3_dpc.model_error``).
@@ -24,6 +25,7 @@ from sb3_dpc.cli import OneLineArgumentParser, positive_int
 from sb3_dpc.experiments.aggregate import (
     DEFAULT_PAIRS,
     IN_RUN_MEAN_FROM,
+    LAST_EVALUATIONS,
     Group,
     final_scores,
     group_rows,
@@ -32,6 +34,7 @@ from sb3_dpc.experiments.aggregate import (
     in_run_error_means,
     in_run_model_errors,
     iqm_estimates,
+    last_mean_scores,
     learning_curves,
     performance_profiles,
 )
@@ -56,16 +59,18 @@ def _timing(runs: list[dict[str, Any]]) -> dict[str, float]:
     }
 
 
-def summarise(groups: list[Group], reps: int, seed: int, in_run_from: int = IN_RUN_MEAN_FROM) -> list[dict[str, Any]]:
+def summarise(
+    groups: list[Group], reps: int, seed: int, in_run_from: int = IN_RUN_MEAN_FROM, last: int = LAST_EVALUATIONS
+) -> list[dict[str, Any]]:
     """
-    Per group: IQM ± CI and timing per algo, the probabilities of improvement, and the in-run model errors (at the
-    table's steps, and averaged over each run from ``in_run_from`` env steps with the bridge / naive ratios per host),
-    JSON-able.
+    Per group: IQM ± CI and timing per algo, the probabilities of improvement (on the final deployed return, and on
+    the mean of each run's ``last`` evaluations), and the in-run model errors (at the table's steps, and averaged over
+    each run from ``in_run_from`` env steps with the bridge / naive ratios per host), JSON-able.
     """
     out = []
     for group in groups:
-        scores = final_scores(group)
-        iqm = iqm_estimates(scores, reps, seed)
+        scores, last_scores = final_scores(group), last_mean_scores(group, last)
+        iqm, last_iqm = iqm_estimates(scores, reps, seed), iqm_estimates(last_scores, reps, seed)
         algos = [
             {
                 "algo": algo,
@@ -75,17 +80,24 @@ def summarise(groups: list[Group], reps: int, seed: int, in_run_from: int = IN_R
                 "iqm": iqm[algo][0],
                 "ci": [iqm[algo][1], iqm[algo][2]],
                 "mean": float(scores[algo].mean()),
+                "last_mean_iqm": last_iqm[algo][0],
+                "last_mean_ci": [last_iqm[algo][1], last_iqm[algo][2]],
+                "last_mean_mean": float(last_scores[algo].mean()),
                 **_timing(runs),
             }
             for algo, runs in group.runs.items()
         ]
-        improvement = [
-            {"x": x, "y": y, "probability": p, "ci": [low, high]}
-            for (x, y), (p, low, high) in improvement_probabilities(scores, DEFAULT_PAIRS, reps, seed).items()
-        ]
+        improvement, last_improvement = (
+            [
+                {"x": x, "y": y, "probability": p, "ci": [low, high]}
+                for (x, y), (p, low, high) in improvement_probabilities(values, DEFAULT_PAIRS, reps, seed).items()
+            ]
+            for values in (scores, last_scores)
+        )
         means = in_run_error_means(group, in_run_from)
         out.append({
             "env": group.env, "variant": group.variant, "algos": algos, "probability_of_improvement": improvement,
+            "last_evaluations": last, "probability_of_improvement_last_mean": last_improvement,
             "in_run_model_error": in_run_model_errors(group), "in_run_model_error_means": means,
             "host_ratios": host_ratios(means, {a["algo"]: a["ms_per_env_step"] for a in algos}),
         })  # fmt: skip
@@ -111,12 +123,19 @@ def markdown(summary: list[dict[str, Any]], left_out: list[dict[str, Any]], comm
                 f"[{algo['ci'][0]:.2f}, {algo['ci'][1]:.2f}] | {algo['mean']:.2f} | {algo['ms_per_env_step']:.1f} | "
                 f"{algo['model_fit_seconds']:.1f} | {algo['rollout_seconds']:.1f} |"
             )
-        if entry["probability_of_improvement"]:
-            lines += ["", "| X | Y | P(X > Y) [95 % CI] |", "|---|---|---|"]
-            for pair in entry["probability_of_improvement"]:
-                lines.append(
-                    f"| {pair['x']} | {pair['y']} | {pair['probability']:.2f} [{pair['ci'][0]:.2f}, {pair['ci'][1]:.2f}] |"
-                )
+        lines += _improvement_table(entry["probability_of_improvement"])
+        lines += [
+            "",
+            f"The mean of each run's last {entry['last_evaluations']} evaluations (a steadier endpoint than the last "
+            "evaluation alone): IQM over seeds [95 % CI] and P(X > Y) on it.",
+            "",
+            "| algo | IQM [95 % CI] | mean |",
+            "|---|---|---|",
+        ]
+        for algo in entry["algos"]:
+            (low, high), iqm, mean = algo["last_mean_ci"], algo["last_mean_iqm"], algo["last_mean_mean"]
+            lines.append(f"| {algo['algo']} | {iqm:.2f} [{low:.2f}, {high:.2f}] | {mean:.2f} |")
+        lines += _improvement_table(entry["probability_of_improvement_last_mean"])
         if entry["in_run_model_error"]:
             lines += _in_run_table(entry["in_run_model_error"])
         if entry["in_run_model_error_means"]:
@@ -127,6 +146,15 @@ def markdown(summary: list[dict[str, Any]], left_out: list[dict[str, Any]], comm
         lines += [f"- {row['cell']}: {row['left_out']}" for row in left_out]
         lines.append("")
     return "\n".join(lines)
+
+
+def _improvement_table(pairs: list[dict[str, Any]]) -> list[str]:
+    if not pairs:
+        return []
+    lines = ["", "| X | Y | P(X > Y) [95 % CI] |", "|---|---|---|"]
+    for pair in pairs:
+        lines.append(f"| {pair['x']} | {pair['y']} | {pair['probability']:.2f} [{pair['ci'][0]:.2f}, {pair['ci'][1]:.2f}] |")
+    return lines
 
 
 def _in_run_table(errors: list[dict[str, Any]]) -> list[str]:
@@ -287,6 +315,7 @@ def write_report(
     command: str = "",
     replace_from: list[str | Path] | None = None,
     in_run_from: int = IN_RUN_MEAN_FROM,
+    last_evaluations: int = LAST_EVALUATIONS,
 ) -> list[Path]:
     """
     Regenerate the sweep's tables and figures from its rows; returns the files written.
@@ -298,8 +327,12 @@ def write_report(
     :param command: the report command, written into ``report.md``
     :param replace_from: model-error sweeps whose rows replace the sweep's rows of the same (task, confounding, model),
         in order (e.g. one model re-measured after a change to it); their commands are listed in ``model_error.md``
+    :param in_run_from: first env step of the in-run model error averaged over each run
+    :param last_evaluations: evaluations averaged into the second endpoint score (the mean of each run's last ones)
     :raises ValueError: not a sweep folder, or no rows
     """
+    if last_evaluations < 1:
+        raise ValueError(f"--last-evals must be >= 1, got {last_evaluations}")
     if in_run_from < 0:
         raise ValueError(f"--in-run-from must be >= 0 env steps, got {in_run_from}")
     sweep = Path(sweep)
@@ -310,7 +343,7 @@ def write_report(
     written = []
     groups, left_out = group_rows(rows)
     if groups or left_out:
-        summary = summarise(groups, reps, seed, in_run_from)
+        summary = summarise(groups, reps, seed, in_run_from, last_evaluations)
         payload: dict[str, Any] = {"sweep": commands[0], "report": command, "reps": reps, "groups": summary}
         payload["left_out"] = [{"cell": row["cell"], "why": row["left_out"]} for row in left_out]
         if groups:
@@ -386,10 +419,19 @@ def main(argv: list[str] | None = None) -> int:
         metavar="STEP",
         help=f"first env step of the in-run model error averaged over each run (default {IN_RUN_MEAN_FROM})",
     )
+    parser.add_argument(
+        "--last-evals",
+        type=positive_int,
+        default=LAST_EVALUATIONS,
+        metavar="N",
+        help=f"evaluations averaged into the second endpoint score, each run's last N (default {LAST_EVALUATIONS})",
+    )
     args = parser.parse_args(argv)
     command = "python -m sb3_dpc.report " + shlex.join(sys.argv[1:] if argv is None else argv)
     try:
-        written = write_report(args.sweep, args.out, args.reps, args.seed, command, args.replace_from, args.in_run_from)
+        written = write_report(
+            args.sweep, args.out, args.reps, args.seed, command, args.replace_from, args.in_run_from, args.last_evals
+        )
     except ValueError as error:
         parser.error(str(error))
     for path in written:
