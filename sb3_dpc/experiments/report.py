@@ -126,8 +126,8 @@ def markdown(summary: list[dict[str, Any]], left_out: list[dict[str, Any]], comm
         lines += _improvement_table(entry["probability_of_improvement"])
         lines += [
             "",
-            f"The mean of each run's last {entry['last_evaluations']} evaluations (a steadier endpoint than the last "
-            "evaluation alone): IQM over seeds [95 % CI] and P(X > Y) on it.",
+            f"The mean of each run's last {entry['last_evaluations']} evaluations (all of them in a run with fewer; a "
+            "steadier endpoint than the last evaluation alone): IQM over seeds [95 % CI] and P(X > Y) on it.",
             "",
             "| algo | IQM [95 % CI] | mean |",
             "|---|---|---|",
