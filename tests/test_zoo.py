@@ -231,11 +231,8 @@ def test_enjoy_video_names_a_renderer_that_fails(pendulum_run, tmp_path, monkeyp
 
 
 @pytest.mark.slow
-def test_enjoy_records_a_video_where_the_machine_renders(tmp_path) -> None:
-    th.set_num_threads(1)
-    assert run.main(_argv("InvertedPendulum", "sac", tmp_path, n=200)) == 0
-    folder = tmp_path / "logs" / "sac" / "ConfoundedInvertedPendulum-v0_1"
-    argv = ["--run", str(folder), "--video", str(tmp_path / "videos"), "--video-length", "20", "--n-episodes", "1"]
+def test_enjoy_records_a_video_where_the_machine_renders(pendulum_run, tmp_path) -> None:
+    argv = ["--run", str(pendulum_run), "--video", str(tmp_path / "videos"), "--video-length", "20", "--n-episodes", "1"]
     headless = _module("sb3_dpc.enjoy", argv, MUJOCO_GL="glfw")
     assert headless.returncode == 2 and "cannot render ConfoundedInvertedPendulum-v0 on this machine" in headless.stderr
     result = _module("sb3_dpc.enjoy", argv, MUJOCO_GL="egl")
