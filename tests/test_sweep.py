@@ -324,6 +324,50 @@ def test_rliable_aggregation_of_synthetic_rows_gives_the_known_iqm(tmp_path) -> 
         write_report(tmp_path, last_evaluations=0)
 
 
+def test_each_algos_ci_is_its_own_and_the_report_says_what_it_cannot_estimate(tmp_path) -> None:
+    rng = np.random.default_rng(1)
+    scores = {"a": rng.normal(size=(6, 1)), "b": rng.normal(size=(5, 1))}
+    both, alone = aggregate.iqm_estimates(scores, 200, 3), aggregate.iqm_estimates({"a": scores["a"]}, 200, 3)
+    assert both["a"] == alone["a"]  # adding an algorithm (or a seed to another one) leaves a's CI as it was
+    assert aggregate.iqm_estimates({"a": scores["a"], "b": scores["b"][:3]}, 200, 3)["a"] == alone["a"]
+    assert aggregate.gap_closed({"sac-dpc": 2.0, "sac-mbpo": 1.0, "sac-mbpo-oracle": 5.0}) == pytest.approx(0.25)
+    assert aggregate.gap_closed({"sac-dpc": 0.0, "sac-mbpo": 1.0, "sac-mbpo-oracle": 5.0}) == pytest.approx(-0.25)
+    assert aggregate.gap_closed({"sac-dpc": 2.0, "sac-mbpo": 5.0, "sac-mbpo-oracle": 5.0}) is None  # no gap
+    assert aggregate.gap_closed({"sac-dpc": 2.0, "sac-mbpo": 1.0}) is None
+    # one sac-mbpo run, one oracle run (whose only evaluation is at 100), two sac-dpc runs; the grid has two more cells
+    _synthetic_sweep(tmp_path, {"sac-dpc": [2.0, 4.0], "sac-mbpo": [1.0], "sac-mbpo-oracle": [9.0]})
+    path = tmp_path / "rows" / "T-sac-mbpo-oracle-seed0.json"
+    row = json.loads(path.read_text())
+    path.write_text(json.dumps({**row, "timesteps": [100], "deployed_return": [9.0]}))
+    grid = json.loads((tmp_path / GRID_FILE).read_text())
+    grid["cells"] += [{"cell_id": "T-sac-mbpo-seed1", "kind": "train"}, {"cell_id": "T-sac-mbpo-oracle-seed1"}]
+    (tmp_path / GRID_FILE).write_text(json.dumps(grid))
+    write_report(tmp_path, reps=100, command="report")
+    report = json.loads((tmp_path / "report" / "report.json").read_text())
+    (entry,) = report["groups"]
+    assert report["not_run"] == ["T-sac-mbpo-seed1", "T-sac-mbpo-oracle-seed1"]
+    assert entry["gap_closed"] == pytest.approx((3.0 - 1.0) / (9.0 - 1.0))  # IQM of 2 runs: their mean
+    assert entry["gap_closed_last_mean"] == pytest.approx((2.25 - 0.75) / (9.0 - 0.75))  # (final / 2, final) means
+    cis = {a["algo"]: a["ci"] for a in entry["algos"]}
+    assert cis["sac-mbpo"] is None and cis["sac-mbpo-oracle"] is None and cis["sac-dpc"] == pytest.approx([2.0, 4.0])
+    pairs = {(p["x"], p["y"]): p["ci"] for p in entry["probability_of_improvement"]}
+    assert pairs[("sac-dpc", "sac-mbpo")] is not None  # two sac-dpc runs resample; one against one would not
+    assert entry["short_runs"] == [{"algo": "sac-mbpo-oracle", "seed": 0, "final_step": 100}]
+    text = (tmp_path / "report" / "report.md").read_text()
+    assert "| sac-mbpo | 1 | 200 | 1.00 [one run: no CI] |" in text
+    assert "gap that sac-dpc closes on the final return, (IQM(sac-dpc) − IQM(sac-mbpo)) / (IQM(sac-mbpo-oracle) − " \
+        "IQM(sac-mbpo)): 25 %." in text  # fmt: skip
+    assert "closes on the mean of the last 10 evaluations" in text and ": 18 %." in text
+    assert "before the group's last one (200 env steps): sac-mbpo-oracle seed 0 (100)" in text
+    assert "without a row yet (not run, or running): 2\n\n- T-sac-mbpo-seed1\n- T-sac-mbpo-oracle-seed1\n" in text
+    _synthetic_sweep(tmp_path / "nogap", {"sac-dpc": [2.0], "sac-mbpo": [5.0], "sac-mbpo-oracle": [4.0]})
+    write_report(tmp_path / "nogap", reps=100, command="report")
+    text = (tmp_path / "nogap" / "report" / "report.md").read_text()
+    assert "final return, (IQM(sac-dpc) − IQM(sac-mbpo)) / (IQM(sac-mbpo-oracle) − IQM(sac-mbpo)): undefined " \
+        "(sac-mbpo-oracle's IQM is not above sac-mbpo's: no gap to close)." in text  # fmt: skip
+    assert "one run: no CI" in text and "P(X > Y)" in text
+
+
 def test_in_run_model_error_table_takes_the_evaluation_nearest_each_step(tmp_path) -> None:
     _synthetic_sweep(tmp_path, {"sac-dpc": [1.0, 2.0], "sac": [0.0, 0.0]})
     series = {  # seed -> (timesteps, kstep_error_1) of the held-out errors the run logged

@@ -8,6 +8,7 @@ different tasks are not on one scale, so nothing is averaged across tasks.
 
 import contextlib
 import warnings
+import zlib
 from collections import defaultdict
 from collections.abc import Iterator, Sequence
 from typing import Any, NamedTuple
@@ -35,6 +36,9 @@ LAST_EVALUATIONS = 10
 #: (sac-dpc vs sac-mbpo, and vs the unconfounded reference), the comparisons the issue asks for
 DEFAULT_PAIRS: tuple[tuple[str, str], ...] = (("sac-dpc", "sac-mbpo"), ("sac-dpc", "sac-mbpo-oracle"))
 
+#: (the bridge, the confounded naive model, the unconfounded reference): the gap of :func:`gap_closed`
+GAP_ALGOS: tuple[str, str, str] = ("sac-dpc", "sac-mbpo", "sac-mbpo-oracle")
+
 
 @contextlib.contextmanager
 def _seeded_bootstrap(seed: int) -> Iterator[np.random.RandomState]:
@@ -52,6 +56,27 @@ def _seeded_bootstrap(seed: int) -> Iterator[np.random.RandomState]:
             yield np.random.RandomState(seed)
     finally:
         np.random.set_state(state)
+
+
+def _key_seed(seed: int, key: str) -> int:
+    """
+    The bootstrap seed of one algorithm (or pair) under the report's ``seed``: derived from both, so that one key's
+    CI does not depend on which other keys are aggregated beside it (adding a seed to one algorithm of a grid leaves
+    the others' CIs as they were).
+    """
+    return int(np.random.SeedSequence([seed, zlib.crc32(key.encode())]).generate_state(1)[0])
+
+
+def _interval_estimates(
+    scores: dict[str, Any], metric: Any, reps: int, seed: int
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """rliable's ``get_interval_estimates``, one key at a time, each with its own seeded bootstrap."""
+    points, intervals = {}, {}
+    for key, value in scores.items():
+        with _seeded_bootstrap(_key_seed(seed, key)) as random_state:
+            point, interval = rly.get_interval_estimates({key: value}, metric, reps=reps, random_state=random_state)
+        points[key], intervals[key] = point[key], interval[key]
+    return points, intervals
 
 
 class Group(NamedTuple):
@@ -108,10 +133,7 @@ def last_mean_scores(group: Group, last: int = LAST_EVALUATIONS) -> dict[str, np
 
 def iqm_estimates(scores: dict[str, np.ndarray], reps: int = 2000, seed: int = 0) -> dict[str, tuple[float, float, float]]:
     """``algo -> (IQM, CI low, CI high)``: the interquartile mean with its stratified-bootstrap 95 % CI."""
-    with _seeded_bootstrap(seed) as random_state:
-        point, interval = rly.get_interval_estimates(
-            scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps, random_state=random_state
-        )
+    point, interval = _interval_estimates(scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps, seed)
     return {algo: (float(point[algo][0]), float(interval[algo][0, 0]), float(interval[algo][1, 0])) for algo in scores}
 
 
@@ -125,18 +147,27 @@ def improvement_probabilities(
     present = [(x, y) for x, y in pairs if x in scores and y in scores]
     if not present:
         return {}
-    with _seeded_bootstrap(seed) as random_state:
-        point, interval = rly.get_interval_estimates(
-            {f"{x},{y}": [scores[x], scores[y]] for x, y in present},
-            metrics.probability_of_improvement,
-            reps=reps,
-            random_state=random_state,
-        )
+    point, interval = _interval_estimates(
+        {f"{x},{y}": [scores[x], scores[y]] for x, y in present}, metrics.probability_of_improvement, reps, seed
+    )
     out = {}
     for x, y in present:
         low, high = np.ravel(interval[f"{x},{y}"])
         out[(x, y)] = (float(point[f"{x},{y}"]), float(low), float(high))
     return out
+
+
+def gap_closed(values: dict[str, float], algos: tuple[str, str, str] = GAP_ALGOS) -> float | None:
+    """
+    The share of the naive → reference gap the bridge closes, ``(bridge − naive) / (reference − naive)``, on one score
+    per algo (the IQMs): 1 where the bridge matches the reference, 0 where it matches the naive model, below 0 where
+    it is below the naive model. ``None`` where an algo is missing or the reference is not above the naive model
+    (no gap to close).
+    """
+    bridge, naive, reference = algos
+    if not all(algo in values for algo in algos) or values[reference] <= values[naive]:
+        return None
+    return (values[bridge] - values[naive]) / (values[reference] - values[naive])
 
 
 def performance_profiles(
@@ -148,10 +179,8 @@ def performance_profiles(
     """
     values = np.concatenate([matrix.ravel() for matrix in scores.values()])
     taus = np.linspace(values.min(), values.max(), n_taus)
-    with _seeded_bootstrap(seed) as random_state:  # rliable's create_performance_profile, seeded (it takes no seed)
-        profiles, cis = rly.get_interval_estimates(
-            scores, lambda x: rly.score_distributions(x, taus), reps=reps, random_state=random_state
-        )
+    # rliable's create_performance_profile, seeded (it takes no seed)
+    profiles, cis = _interval_estimates(scores, lambda x: rly.score_distributions(x, taus), reps, seed)
     return taus, profiles, cis
 
 
@@ -180,8 +209,7 @@ def learning_curves(group: Group, reps: int = 2000, seed: int = 0) -> Curves:
     def iqm_per_step(scores: np.ndarray) -> np.ndarray:
         return np.array([metrics.aggregate_iqm(scores[..., step]) for step in range(scores.shape[-1])])
 
-    with _seeded_bootstrap(seed) as random_state:
-        point, interval = rly.get_interval_estimates(curves, iqm_per_step, reps=reps, random_state=random_state)
+    point, interval = _interval_estimates(curves, iqm_per_step, reps, seed)
     return Curves(np.array(common), point, interval, dropped)
 
 

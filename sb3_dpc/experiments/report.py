@@ -4,10 +4,11 @@ Every table and figure of a sweep, from its rows alone (``<sweep>/rows/*.json`` 
     python -m sb3_dpc.report results/sweeps/linear
 
 Training rows: ``report.md`` (per task: IQM of the final deployed return with stratified-bootstrap 95 % CIs, the
-probability of improvement of sac-dpc over sac-mbpo and over sac-mbpo-oracle, both again on the mean of each run's
-last ``--last-evals`` evaluations, wall clock per env step, and the
-cells left out with why, the world model's error inside the runs at the Table 3 steps and averaged over each run
-with bridge / naive per host), ``report.json`` (the same numbers), ``learning_curves.png`` (IQM with 95 % CI bands) and
+probability of improvement of sac-dpc over sac-mbpo and over sac-mbpo-oracle, the share of the sac-mbpo →
+sac-mbpo-oracle gap sac-dpc closes, all again on the mean of each run's last ``--last-evals`` evaluations, wall clock
+per env step, the world model's error inside the runs at the Table 3 steps and averaged over each run with bridge /
+naive per host, the runs that end early, the cells left out with why and the grid's cells without a row yet),
+``report.json`` (the same numbers), ``learning_curves.png`` (IQM with 95 % CI bands) and
 ``performance_profiles.png``. Model-error rows: ``model_error.md`` (the tables of ``python -m sb3_dpc.model_error``).
 """
 
@@ -21,13 +22,15 @@ import numpy as np
 from matplotlib.figure import Figure
 from rliable import plot_utils
 
-from sb3_dpc.cli import OneLineArgumentParser, positive_int
+from sb3_dpc.cli import OneLineArgumentParser, int_at_least, positive_int
 from sb3_dpc.experiments.aggregate import (
     DEFAULT_PAIRS,
+    GAP_ALGOS,
     IN_RUN_MEAN_FROM,
     LAST_EVALUATIONS,
     Group,
     final_scores,
+    gap_closed,
     group_rows,
     host_ratios,
     improvement_probabilities,
@@ -78,34 +81,76 @@ def summarise(
                 "seeds": [row["seed"] for row in runs],
                 "final_step": max(row["timesteps"][-1] for row in runs),
                 "iqm": iqm[algo][0],
-                "ci": [iqm[algo][1], iqm[algo][2]],
+                "ci": _ci(iqm[algo], len(runs) > 1),
                 "mean": float(scores[algo].mean()),
                 "last_mean_iqm": last_iqm[algo][0],
-                "last_mean_ci": [last_iqm[algo][1], last_iqm[algo][2]],
+                "last_mean_ci": _ci(last_iqm[algo], len(runs) > 1),
                 "last_mean_mean": float(last_scores[algo].mean()),
                 **_timing(runs),
             }
             for algo, runs in group.runs.items()
         ]
+        n_runs = {algo: len(runs) for algo, runs in group.runs.items()}
         improvement, last_improvement = (
             [
-                {"x": x, "y": y, "probability": p, "ci": [low, high]}
+                {"x": x, "y": y, "probability": p, "ci": _ci((p, low, high), max(n_runs[x], n_runs[y]) > 1)}
                 for (x, y), (p, low, high) in improvement_probabilities(values, DEFAULT_PAIRS, reps, seed).items()
             ]
             for values in (scores, last_scores)
         )
+        last_step = max(row["timesteps"][-1] for runs in group.runs.values() for row in runs)
+        short = [
+            {"algo": algo, "seed": row["seed"], "final_step": row["timesteps"][-1]}
+            for algo, runs in group.runs.items()
+            for row in runs
+            if row["timesteps"][-1] < last_step
+        ]
         means = in_run_error_means(group, in_run_from)
         out.append({
             "env": group.env, "variant": group.variant, "algos": algos, "probability_of_improvement": improvement,
-            "last_evaluations": last, "probability_of_improvement_last_mean": last_improvement,
+            "last_evaluations": last, "probability_of_improvement_last_mean": last_improvement, "short_runs": short,
+            "gap_closed": gap_closed({a: v[0] for a, v in iqm.items()}),
+            "gap_closed_last_mean": gap_closed({a: v[0] for a, v in last_iqm.items()}),
             "in_run_model_error": in_run_model_errors(group), "in_run_model_error_means": means,
             "host_ratios": host_ratios(means, {a["algo"]: a["ms_per_env_step"] for a in algos}),
         })  # fmt: skip
     return out
 
 
-def markdown(summary: list[dict[str, Any]], left_out: list[dict[str, Any]], commands: list[str], reps: int) -> str:
-    """``report.md``: the commands, then per group the IQM table, the probabilities of improvement and the timing."""
+def _ci(estimate: tuple[float, float, float], resampled: bool) -> list[float] | None:
+    """The CI of ``(point, low, high)``; ``None`` where a single run per side makes every resample the same."""
+    return [estimate[1], estimate[2]] if resampled else None
+
+
+def _estimate(point: float, ci: list[float] | None) -> str:
+    return f"{point:.2f} [{ci[0]:.2f}, {ci[1]:.2f}]" if ci is not None else f"{point:.2f} [one run: no CI]"
+
+
+def _gap_line(share: float | None, what: str) -> list[str]:
+    bridge, naive, reference = GAP_ALGOS
+    text = (
+        f"{100 * share:.0f} %"
+        if share is not None
+        else f"undefined ({reference}'s IQM is not above {naive}'s: no gap to close)"
+    )
+    return [
+        "",
+        f"Share of the {naive} → {reference} gap that {bridge} closes on {what}, (IQM({bridge}) − IQM({naive})) / "
+        f"(IQM({reference}) − IQM({naive})): {text}.",
+    ]
+
+
+def markdown(
+    summary: list[dict[str, Any]],
+    left_out: list[dict[str, Any]],
+    commands: list[str],
+    reps: int,
+    not_run: list[str] | None = None,
+) -> str:
+    """
+    ``report.md``: the commands, then per group the IQM table, the probabilities of improvement and the timing; the
+    cells left out, and the grid's cells without a row (``not_run``).
+    """
     lines = [f"Sweep: `{commands[0]}`", "", f"Report: `{commands[1]}`", ""]
     lines += [
         f"Final deployed return (kappa = 0, the last evaluation of each run): IQM over seeds [stratified-bootstrap "
@@ -119,11 +164,21 @@ def markdown(summary: list[dict[str, Any]], left_out: list[dict[str, Any]], comm
                   "rollout s |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for algo in entry["algos"]:
             lines.append(
-                f"| {algo['algo']} | {algo['n_seeds']} | {algo['final_step']} | {algo['iqm']:.2f} "
-                f"[{algo['ci'][0]:.2f}, {algo['ci'][1]:.2f}] | {algo['mean']:.2f} | {algo['ms_per_env_step']:.1f} | "
-                f"{algo['model_fit_seconds']:.1f} | {algo['rollout_seconds']:.1f} |"
+                f"| {algo['algo']} | {algo['n_seeds']} | {algo['final_step']} | {_estimate(algo['iqm'], algo['ci'])} "
+                f"| {algo['mean']:.2f} | {algo['ms_per_env_step']:.1f} | {algo['model_fit_seconds']:.1f} | "
+                f"{algo['rollout_seconds']:.1f} |"
             )
+        if entry["short_runs"]:
+            runs = ", ".join(f"{r['algo']} seed {r['seed']} ({r['final_step']})" for r in entry["short_runs"])
+            lines += [
+                "",
+                f"Runs whose last evaluation is before the group's last one ({max(a['final_step'] for a in entry['algos'])} "
+                f"env steps): {runs}; their final return is from that step, and the learning curves stop at the "
+                "steps every run evaluated at.",
+            ]
         lines += _improvement_table(entry["probability_of_improvement"])
+        if all(a in {x["algo"] for x in entry["algos"]} for a in GAP_ALGOS):
+            lines += _gap_line(entry["gap_closed"], "the final return")
         lines += [
             "",
             f"The mean of each run's last {entry['last_evaluations']} evaluations (all of them in a run with fewer; a "
@@ -133,9 +188,12 @@ def markdown(summary: list[dict[str, Any]], left_out: list[dict[str, Any]], comm
             "|---|---|---|",
         ]
         for algo in entry["algos"]:
-            (low, high), iqm, mean = algo["last_mean_ci"], algo["last_mean_iqm"], algo["last_mean_mean"]
-            lines.append(f"| {algo['algo']} | {iqm:.2f} [{low:.2f}, {high:.2f}] | {mean:.2f} |")
+            lines.append(
+                f"| {algo['algo']} | {_estimate(algo['last_mean_iqm'], algo['last_mean_ci'])} | {algo['last_mean_mean']:.2f} |"
+            )
         lines += _improvement_table(entry["probability_of_improvement_last_mean"])
+        if all(a in {x["algo"] for x in entry["algos"]} for a in GAP_ALGOS):
+            lines += _gap_line(entry["gap_closed_last_mean"], f"the mean of the last {entry['last_evaluations']} evaluations")
         if entry["in_run_model_error"]:
             lines += _in_run_table(entry["in_run_model_error"])
         if entry["in_run_model_error_means"]:
@@ -145,6 +203,10 @@ def markdown(summary: list[dict[str, Any]], left_out: list[dict[str, Any]], comm
         lines += ["Cells left out of the aggregates:", ""]
         lines += [f"- {row['cell']}: {row['left_out']}" for row in left_out]
         lines.append("")
+    if not_run:
+        lines += [f"Cells of the grid without a row yet (not run, or running): {len(not_run)}", ""]
+        lines += [f"- {cell}" for cell in not_run]
+        lines.append("")
     return "\n".join(lines)
 
 
@@ -153,7 +215,7 @@ def _improvement_table(pairs: list[dict[str, Any]]) -> list[str]:
         return []
     lines = ["", "| X | Y | P(X > Y) [95 % CI] |", "|---|---|---|"]
     for pair in pairs:
-        lines.append(f"| {pair['x']} | {pair['y']} | {pair['probability']:.2f} [{pair['ci'][0]:.2f}, {pair['ci'][1]:.2f}] |")
+        lines.append(f"| {pair['x']} | {pair['y']} | {_estimate(pair['probability'], pair['ci'])} |")
     return lines
 
 
@@ -342,10 +404,14 @@ def write_report(
     commands = [read_grid(sweep)["command"], command]
     written = []
     groups, left_out = group_rows(rows)
-    if groups or left_out:
+    have = {row["cell"] for row in rows}
+    cells = read_grid(sweep)["cells"]
+    not_run = [c["cell_id"] for c in cells if c.get("kind", "train") == "train" and c["cell_id"] not in have]
+    if groups or left_out or not_run:
         summary = summarise(groups, reps, seed, in_run_from, last_evaluations)
         payload: dict[str, Any] = {"sweep": commands[0], "report": command, "reps": reps, "groups": summary}
         payload["left_out"] = [{"cell": row["cell"], "why": row["left_out"]} for row in left_out]
+        payload["not_run"] = not_run
         if groups:
             curves, dropped = plot_learning_curves(groups, reps, seed)
             payload["learning_curve_dropped_steps"] = dropped
@@ -353,7 +419,7 @@ def write_report(
             _save(plot_performance_profiles(groups, reps, seed), out / "performance_profiles.png")
             written += [out / "learning_curves.png", out / "performance_profiles.png"]
         atomic_write_json(out / "report.json", payload)
-        atomic_write_text(out / "report.md", markdown(summary, left_out, commands, reps))
+        atomic_write_text(out / "report.md", markdown(summary, left_out, commands, reps, not_run))
         written += [out / "report.json", out / "report.md"]
     model_rows = _model_error_rows(rows)
     replacements = []
@@ -404,7 +470,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("sweep", help="a sweep's results folder (python -m sb3_dpc.sweep --out)")
     parser.add_argument("--out", default=None, help="where to write (default <sweep>/report)")
     parser.add_argument("--reps", type=positive_int, default=2000, help="bootstrap resamples")
-    parser.add_argument("--seed", type=int, default=0, help="the bootstrap's seed")
+    parser.add_argument("--seed", type=int_at_least(0), default=0, help="the bootstrap's seed")
     parser.add_argument(
         "--replace-from",
         action="append",

@@ -67,10 +67,10 @@ def write_grid(folder: Path, cells: Sequence[Cell], command: str) -> None:
 
 
 def read_rows(folder: str | os.PathLike[str]) -> list[dict[str, Any]]:
-    """The rows of a sweep folder (``rows/*.json``), in the grid's cell order."""
+    """The rows of a sweep folder (``rows/*.json``), in the grid's cell order (rows of cells not in it last, by name)."""
     folder = Path(folder)
     order = {cell["cell_id"]: index for index, cell in enumerate(json.loads((folder / GRID_FILE).read_text())["cells"])}
-    rows = [json.loads(path.read_text()) for path in (folder / ROWS_FOLDER).glob("*.json")]
+    rows = [json.loads(path.read_text()) for path in sorted((folder / ROWS_FOLDER).glob("*.json"))]
     return sorted(rows, key=lambda row: order.get(row["cell"], len(order)))
 
 
