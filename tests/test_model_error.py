@@ -44,8 +44,12 @@ def test_collect_records_applied_actions_and_states() -> None:
     assert not np.allclose(data.transitions.action, data.agent_action)  # the reflex acted
     # sim_state[i] restores transitions.obs[i]
     np.testing.assert_allclose(env.unwrapped.set_sim_state(data.sim_state[17]), data.transitions.obs[17], rtol=1e-6)
-    # episodes are contiguous; a 30-step time limit gives episode ids that change every <= 30 rows
-    assert np.all(np.diff(data.episode) >= 0) and data.step.max() <= 29
+    # episodes are contiguous and numbered in order: a new id exactly where the step count starts again, the step
+    # count going up by one within an episode and, with a 30-step time limit, never past 29
+    new_episode = np.diff(data.episode)
+    assert set(new_episode) <= {0, 1} and data.step[0] == 0 and data.step.max() <= 29
+    np.testing.assert_array_equal(new_episode == 1, data.step[1:] == 0)
+    np.testing.assert_array_equal(data.step[1:][new_episode == 0], data.step[:-1][new_episode == 0] + 1)
     starts = data.start_indices(5)
     assert np.all(data.episode[starts] == data.episode[starts + 4])
     np.testing.assert_array_equal(data.action_sequences(starts[:3], 5)[:, 0], data.agent_action[starts[:3]])
@@ -89,10 +93,19 @@ def test_monte_carlo_protocol_perfect_model_sits_on_its_floor() -> None:
         kstep_error(AnalyticModel(env), truth, protocol="exact")
 
 
-def test_open_loop_rollout_shapes() -> None:
+def test_open_loop_rollout_feeds_each_prediction_back() -> None:
     env = gym.make(LINEAR_ENV_ID)
-    obs, reward = open_loop_rollout(AnalyticModel(env), np.zeros((5, 3)), np.zeros((5, 7, 2)))
+    model, rng = AnalyticModel(env), np.random.default_rng(0)
+    start, actions = rng.normal(size=(5, 3)), rng.uniform(-1, 1, (5, 7, 2))
+    obs, reward = open_loop_rollout(model, start, actions)
     assert obs.shape == (5, 7, 3) and reward.shape == (5, 7)
+    previous = start.astype(np.float32)
+    for t in range(7):  # step t starts from step t - 1's prediction under the t-th action
+        expected_obs, expected_reward = model.predict(previous, actions[:, t].astype(np.float32))
+        np.testing.assert_allclose(obs[:, t], expected_obs, rtol=1e-6)
+        np.testing.assert_allclose(reward[:, t], expected_reward, rtol=1e-6)
+        previous = obs[:, t].astype(np.float32)
+    assert not np.allclose(obs[:, 1], obs[:, 0])
 
 
 def test_model_error_cli_writes_rows_and_table(tmp_path) -> None:

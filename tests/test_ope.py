@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch as th
 
+from sb3_dpc import rhc
 from sb3_dpc.ope.data import (
     DROPPED,
     RHC_COLUMNS,
@@ -358,6 +359,11 @@ def test_bootstrap_is_seeded_and_shared() -> None:
     assert se == pytest.approx(np.subtract(*np.percentile(ates, [75, 25])) / 1.34898)
     assert (low, high) == pytest.approx(tuple(np.percentile(ates, [2.5, 97.5])))
     assert ols.effect is not None and ols.effect.ate == pytest.approx(ols.point["always"] - ols.point["never"])
+    # ols, with an intercept, reproduces each resample's mean outcome as the clinicians' value: the protocol's floor
+    reference = float(data.outcome.mean()) + 0.5
+    np.testing.assert_allclose(
+        rhc.log_mse({("ols", 2): ols}, reference)[("ols", 2)], rhc.bootstrap_floor(data.outcome, 3, 4, reference), atol=1e-4
+    )  # the float32 outcome's means
 
 
 def test_resamples_record_their_patients(synthetic_csv: Path) -> None:

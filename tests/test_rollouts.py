@@ -114,6 +114,48 @@ def test_geometric_jsd_matches_its_definition(alpha: float) -> None:
     np.testing.assert_allclose(pairwise_geometric_jsd(mean, var), [2 * pair / 3], rtol=1e-12)
 
 
+class StepModel:
+    """Stand-in for a world model's ``sample``: the step column (2) goes up by one, the reward is the step it left."""
+
+    def sample(self, obs: np.ndarray, action: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        return obs + np.array([0.0, 0.0, 1.0], np.float32), obs[:, 2].copy()
+
+
+class SpacedZeroPolicy(ZeroPolicy):
+    observation_space, action_space = OBS_SPACE, ACTION_SPACE
+
+
+def test_mbpo_stores_terminal_observations_and_restarts_from_real_states() -> None:
+    # even row ids terminate on reaching step 2; odd ones run into the horizon (3) and are truncated there
+    strategy = MBPORollout((0, 0, 3, 3))
+    buffer = strategy.make_model_buffer(3 * 4, OBS_SPACE, ACTION_SPACE, "cpu", 4)
+    starts = np.stack([np.arange(4) * 2.0, np.zeros(4), np.zeros(4)], axis=1).astype(np.float32)  # even ids only
+
+    def terminate(obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray) -> np.ndarray:
+        return (next_obs[:, 0] % 2 == 0) & (next_obs[:, 2] >= 2)
+
+    result = strategy.rollout(StepModel(), SpacedZeroPolicy(), starts, buffer, terminate, 4, 0, np.random.default_rng(0))
+    assert result.n_stored == 12 and result.metrics["mean_horizon"] == 3.0 and buffer.size() == 3
+    obs, next_obs = buffer.observations[:, :, 2], buffer.next_observations[:, :, 2]
+    # step 1: 0 -> 1; step 2: 1 -> 2 terminates and is stored with its terminal state (2), not the restart's (0)
+    np.testing.assert_array_equal(obs[:2], [[0, 0, 0, 0], [1, 1, 1, 1]])
+    np.testing.assert_array_equal(next_obs[:2], [[1, 1, 1, 1], [2, 2, 2, 2]])
+    np.testing.assert_array_equal(buffer.dones[:2], [[0, 0, 0, 0], [1, 1, 1, 1]])
+    # step 3 starts again from real states (step 0, an id of start_obs) and is not a terminal step
+    np.testing.assert_array_equal(obs[2], [0, 0, 0, 0])
+    np.testing.assert_array_equal(next_obs[2], [1, 1, 1, 1])
+    assert set(buffer.observations[2, :, 0]) <= {0.0, 2.0, 4.0, 6.0} and not buffer.dones[2].any()
+    np.testing.assert_array_equal(buffer.rewards, [[0] * 4, [1] * 4, [0] * 4])
+    # an odd id runs into the horizon: stored as a timeout (done, but not terminal for the critic's target)
+    odd = starts.copy()
+    odd[:, 0] += 1
+    buffer = strategy.make_model_buffer(3 * 4, OBS_SPACE, ACTION_SPACE, "cpu", 4)
+    strategy.rollout(StepModel(), SpacedZeroPolicy(), odd, buffer, terminate, 4, 0, np.random.default_rng(0))
+    np.testing.assert_array_equal(buffer.next_observations[:, :, 2], [[1] * 4, [2] * 4, [3] * 4])
+    np.testing.assert_array_equal(buffer.dones, [[0] * 4, [0] * 4, [1] * 4])
+    np.testing.assert_array_equal(buffer.timeouts, [[0] * 4, [0] * 4, [1] * 4])
+
+
 def test_m2ac_stores_a_kept_terminal_transition_once_as_done() -> None:
     """The least uncertain rows (ids 0-4) end at step 0: kept there with done = True, never stepped again."""
     n_rows, horizon = 50, 4

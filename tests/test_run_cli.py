@@ -215,23 +215,25 @@ def test_bad_config_file(tmp_path, capsys) -> None:
     for content, message in cases:
         bad = tmp_path / "bad.yml"
         bad.write_text(content)
-        with pytest.raises(SystemExit):
+        with pytest.raises(SystemExit) as exit_info:
             run.main(["-conf", str(bad), "--env", "Linear", "-f", str(tmp_path / "logs"), "--no-progress"])
-        assert message in capsys.readouterr().err
-    with pytest.raises(SystemExit):
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
         run.main(["-conf", str(tmp_path / "missing.yml"), "-f", str(tmp_path / "logs")])
-    assert "cannot read" in capsys.readouterr().err
+    assert exit_info.value.code == 2 and "cannot read" in capsys.readouterr().err
+    assert not (tmp_path / "logs").exists()
 
 
-def test_failure_before_first_step_leaves_no_run_folder(tmp_path, monkeypatch) -> None:
+def test_failure_before_first_step_leaves_no_run_folder(tmp_path, monkeypatch, capsys) -> None:
     th.set_num_threads(1)
 
     def fail(*args, **kwargs):
         raise ValueError("the first step failed")
 
     monkeypatch.setattr(SACDPC, "learn", fail)
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as exit_info:
         run.main(_argv("Linear", "sac-dpc", tmp_path))
+    assert exit_info.value.code == 2 and "the first step failed" in capsys.readouterr().err
     assert not (tmp_path / "logs").exists()
     assert not list((tmp_path / "tb").glob("*/*"))
     monkeypatch.undo()

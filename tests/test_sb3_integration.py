@@ -278,9 +278,12 @@ def test_a_reference_model_is_fitted_beside_and_scored_on_the_same_truth(tmp_pat
     agent.reference_world_model.fit = lambda data, **kwargs: fitted_rows.append(len(data.obs)) or original_fit(data, **kwargs)
     scored: list = []
     original_error = callbacks_module.kstep_error
-    monkeypatch.setattr(
-        callbacks_module, "kstep_error", lambda model, truth: scored.append((model, truth)) or original_error(model, truth)
-    )
+
+    def recording_error(model, truth):
+        scored.append((model, truth, original_error(model, truth)))
+        return scored[-1][2]
+
+    monkeypatch.setattr(callbacks_module, "kstep_error", recording_error)
     agent.learn(300)
     assert fitted_rows == [100, 200, 300]  # at every fit, on the same real data as the world model in use
     errors = agent.dynamics_callback.kstep_errors
@@ -290,8 +293,13 @@ def test_a_reference_model_is_fitted_beside_and_scored_on_the_same_truth(tmp_pat
     )
     assert all(e["reference_kstep_error_1"] != e["kstep_error_1"] for e in errors)
     # both models on one truth per evaluation: the same start states and actions
-    assert [model for model, _ in scored] == [agent.world_model, agent.reference_world_model] * 2
+    assert [model for model, _, _ in scored] == [agent.world_model, agent.reference_world_model] * 2
     assert scored[0][1] is scored[1][1] and scored[2][1] is scored[3][1]
+    # what the callback logs is the benchmark's error: its first and its last (5th) step
+    for entry, (_, _, own), (_, _, reference) in zip(errors, scored[::2], scored[1::2], strict=True):
+        assert len(own.mse) == len(reference.mse) == 5
+        assert (entry["kstep_error_1"], entry["kstep_error_5"]) == (own.mse[0], own.mse[-1])
+        assert (entry["reference_kstep_error_1"], entry["reference_kstep_error_5"]) == (reference.mse[0], reference.mse[-1])
     agent.save(tmp_path / "agent.zip")  # the reference is not saved; a loaded agent builds a fresh one
     assert isinstance(SACDPC.load(tmp_path / "agent.zip", device="cpu").reference_world_model, NaiveWorldModel)
     with pytest.raises(ValueError, match="reference_world_model must be one of"):

@@ -385,7 +385,10 @@ def test_proxy_samplers_draw_from_the_right_rows() -> None:
     marginal = MarginalProxySampler(max_rows=50)
     marginal.fit(obs, proxy_w, th.Generator().manual_seed(0))
     assert marginal.tensors["proxy_w"].shape == (50, 1)
-    assert len(set(marginal.sample(th.zeros(1, 1), 500, rng)[0, :, 0].tolist())) > 30
+    kept = set(marginal.tensors["proxy_w"][:, 0].tolist())
+    assert len(kept) == 50 and kept <= set(proxy_w[:, 0].tolist())  # 50 distinct rows of the data
+    drawn = set(marginal.sample(th.zeros(1, 1), 500, rng)[0, :, 0].tolist())
+    assert drawn <= kept and len(drawn) > 40  # from the kept rows only, whatever the state; 500 draws reach most
     with pytest.raises(RuntimeError, match="fit the world model first"):
         MarginalProxySampler().sample(th.zeros(1, 1), 2, rng)
 
@@ -449,6 +452,7 @@ def test_prediction_shapes_and_dtypes(name: str, tiny_data: Transitions) -> None
     mean, var = model.member_predictions(obs, action)
     assert mean.shape == var.shape == (2, 7, 4) and (var > 0).all()
     np.testing.assert_allclose(mean.mean(0)[:, :3], next_obs, rtol=1e-6)
+    np.testing.assert_allclose(mean.mean(0)[:, 3], reward, rtol=1e-6, atol=1e-7)
     assert model.member_predictions(obs[0], action[0])[0].shape == (2, 4)
     empty_obs, empty_reward = model.predict(np.zeros((0, 3)), np.zeros((0, 2)))
     assert empty_obs.shape == (0, 3) and empty_reward.shape == (0,)
@@ -564,8 +568,9 @@ def test_refitting_continues_from_the_current_weights(name: str, tiny_data: Tran
     continued_loss = trained.fit(tiny_data, max_gradient_steps=1)["train_loss"]
     fresh_loss = fresh.fit(tiny_data, max_gradient_steps=1)["train_loss"]
     assert continued_loss < fresh_loss - 0.5 * abs(fresh_loss)
+    one_epoch = trained.fit(tiny_data, max_epochs=1)["gradient_steps"]
     stats = trained.fit(tiny_data, max_epochs=3)
-    assert stats["epochs"] <= 3 and stats["gradient_steps"] >= 1
+    assert one_epoch >= 1 and stats["epochs"] == 3 and stats["gradient_steps"] == 3 * one_epoch
 
 
 def test_fit_stops_early_and_reports(tiny_data: Transitions) -> None:

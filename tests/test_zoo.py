@@ -2,6 +2,7 @@
 
 import argparse
 import json
+import pickle
 import shutil
 import subprocess
 import sys
@@ -22,6 +23,8 @@ from test_run_cli import LINEAR, TINY, TINY_MODEL_BASED, _argv
 
 import sb3_dpc  # noqa: F401
 from sb3_dpc import enjoy, run
+from sb3_dpc.zoo.deployment import deployment_env
+from sb3_dpc.zoo.layout import find_run_folder
 
 ENV = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin", "MPLBACKEND": "Agg"}
 
@@ -64,7 +67,7 @@ def test_continue_from_a_checkpoint_with_its_own_replay_buffer(dpc_run, tmp_path
     checkpoint = dpc_run / "rl_model_200_steps.zip"
     assert (dpc_run / "rl_model_replay_buffer_200_steps.pkl").exists() and (dpc_run / "replay_buffer.pkl").exists()
     saved = json.loads((dpc_run / "rl_model_timing_200_steps.json").read_text())
-    assert saved["n_timesteps"] == 200 and saved["model_fits"] >= 1 and 0 < saved["wall_seconds"]
+    assert saved["n_timesteps"] == 200 and saved["model_fits"] == 1  # the fit at 100; the checkpoint precedes 200's
     result = _continue(checkpoint, tmp_path, "--save-replay-buffer")
     assert result.returncode == 0, result.stderr
     (folder,) = (tmp_path / "logs" / "sac-dpc").iterdir()
@@ -282,6 +285,14 @@ def test_n_envs_and_normalize_keys(tmp_path) -> None:
     assert hyperparams["normalize_kwargs"] == {"norm_reward": False}  # how rl_zoo3 reads it back
     mean, _ = run.evaluate_run(folder, n_episodes=1, seed=0, device="cpu")
     assert np.isfinite(mean)
+    # the evaluations' env: kappa = 0, the run's statistics, frozen, rewards as the env gives them
+    deployed = deployment_env(find_run_folder(folder), 1, 0)
+    with open(folder / LINEAR / "vecnormalize.pkl", "rb") as file:
+        saved = pickle.load(file)
+    assert deployed.training is False and deployed.norm_reward is False and saved.training is True
+    np.testing.assert_array_equal(deployed.obs_rms.mean, saved.obs_rms.mean)
+    np.testing.assert_array_equal(deployed.obs_rms.var, saved.obs_rms.var)
+    assert deployed.venv.envs[0].unwrapped.confounding.action_confounding == 0.0
 
 
 def test_progress_bar_on_a_terminal(tmp_path) -> None:
