@@ -679,3 +679,6 @@ def test_a_termination_function_given_to_the_agent_serves_an_env_without_one() -
     agent.learn(TINY_AGENT["learning_starts"] + 2 * TINY_AGENT["model_train_freq"])
     assert agent.dynamics_callback.termination_fn is never_logged
     assert calls, "the model rollouts never called the given termination function"
+    # every model step of every round (MBPO stores all of them) went through it, one call per step of 50 rows
+    assert set(calls) == {TINY_AGENT["rollout_batch_size"]}
+    assert sum(calls) == agent.dynamics_callback.total_rollout_transitions
