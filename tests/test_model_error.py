@@ -76,14 +76,19 @@ def test_monte_carlo_protocol_perfect_model_sits_on_its_floor() -> None:
     held_out = collect(env, 800, seed=2)
     truth = interventional_truth(env, held_out, horizon=3, n_starts=150, n_samples=40, seed=0)
     exact = kstep_error(AnalyticModel(env), truth, protocol="monte_carlo", n_rollouts=20, seed=3)
-    samples, _ = sampled_rollouts(AnalyticModel(env), truth.start_obs, truth.actions, 20, np.random.default_rng(3))
+    samples, reward_samples = sampled_rollouts(
+        AnalyticModel(env), truth.start_obs, truth.actions, 20, np.random.default_rng(3)
+    )
     per_start = ((samples.mean(axis=0) - truth.obs) ** 2).mean(axis=2)  # (n, k), what exact.mse averages
     np.testing.assert_allclose(per_start.mean(axis=0), exact.mse)
     standard_error = per_start.std(axis=0, ddof=1) / np.sqrt(len(per_start))
     assert np.all(np.abs(exact.mse - exact.truth_floor) < 3 * standard_error)
     assert np.all(exact.truth_floor > 0)
     np.testing.assert_allclose(exact.truth_floor, (truth.obs_se**2).mean(axis=(0, 2)) * (1 + 40 / 20))
-    assert exact.reward_mse[0] < 3 * exact.reward_floor[0]
+    per_start_reward = (reward_samples.mean(axis=0) - truth.reward) ** 2  # the confounded reward: the same check
+    np.testing.assert_allclose(per_start_reward.mean(axis=0), exact.reward_mse)
+    reward_error = per_start_reward.std(axis=0, ddof=1) / np.sqrt(len(per_start_reward))
+    assert np.all(np.abs(exact.reward_mse - exact.reward_floor) < 3 * reward_error) and np.all(exact.reward_floor > 0)
     biased = kstep_error(AnalyticModel(env, bias=0.3), truth, protocol="monte_carlo", n_rollouts=20, seed=3)
     assert biased.mse[0] == pytest.approx(0.09 + exact.mse[0], rel=0.2)
     # standardised units divide each coordinate by its std

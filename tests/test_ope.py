@@ -443,8 +443,16 @@ def test_cli_end_to_end(synthetic_csv: Path, tmp_path: Path) -> None:
     assert all(list(row) == list(ATE_FIELDS) for row in ate_rows)
     assert {row["proxies"] for row in payload} == {2, 8} and {row["run"] for row in value_rows} == {0, 1}
     assert {row["policy"] for row in value_rows} == {"always", "never", "clinicians"}
+    per_run: dict = {}
+    for row in value_rows:
+        per_run.setdefault((row["estimator"], row["proxies"], row["run"]), {})[row["policy"]] = row["value"]
     for row in ate_rows:
         assert row["ci_low"] < row["ci_high"] and row["se"] > 0
+        # the robust bootstrap SE and the percentile interval of the runs' always - never
+        ates = [v["always"] - v["never"] for (e, p, _), v in per_run.items() if (e, p) == (row["estimator"], row["proxies"])]
+        assert len(ates) == 2
+        assert row["se"] == pytest.approx(np.subtract(*np.percentile(ates, [75, 25])) / 1.34898)
+        assert (row["ci_low"], row["ci_high"]) == pytest.approx(tuple(np.percentile(ates, [2.5, 97.5])))
         analytic = [row[key] for key in ("sandwich_se", "sandwich_low", "sandwich_high", "classical_se")]
         if row["estimator"] in ("ols", "p2sls"):
             assert row["sandwich_low"] < row["ate"] < row["sandwich_high"] and row["sandwich_se"] > 0

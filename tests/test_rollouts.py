@@ -301,10 +301,12 @@ def test_new_hosts_train_save_and_reload(algo: str, tmp_path) -> None:
     assert timing["model_fits"] == 3
     if host == "m2ac":  # no termination on the analytic env: int(50 w_h) rows at h = 0, 1, 2 of every round
         assert timing["rollout_transitions"] == 3 * (18 + 12 + 6)
-    else:
-        assert 0 < timing["rollout_transitions"] <= 3 * 3 * 50
     events = EventAccumulator(str(tmp_path / "tb" / "ConfoundedLinear-v0" / f"{algo.upper()}_1")).Reload()
     tags = set(events.Tags()["scalars"])
+    if host == "macura":  # rows stop at their first uncertain step: each round's stored rows are 50 x its mean horizon
+        horizons = [event.value for event in events.Scalars("model/mean_horizon")]
+        assert len(horizons) == 3 and all(0 < h <= 3 for h in horizons)
+        assert timing["rollout_transitions"] == pytest.approx(50 * sum(horizons))
     expected = {"model/kept_fraction", "model/mean_horizon", "model/uncertainty_q50", "model/kept_fraction_3"}
     expected |= {"model/reward_penalty"} if host == "m2ac" else {"model/uncertainty_threshold", "model/uncertainty_border"}
     assert expected <= tags
