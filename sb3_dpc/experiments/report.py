@@ -160,6 +160,7 @@ def markdown(
     ]
     for entry in summary:
         name = entry["env"] + (f" [{entry['variant']}]" if entry["variant"] else "")
+        gap_algos = set(GAP_ALGOS) <= {algo["algo"] for algo in entry["algos"]}  # the gap lines need all three
         lines += [f"### {name}", "", "| algo | seeds | env steps | IQM [95 % CI] | mean | ms per env step | model fit s | "
                   "rollout s |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for algo in entry["algos"]:
@@ -177,7 +178,7 @@ def markdown(
                 "steps every run evaluated at.",
             ]
         lines += _improvement_table(entry["probability_of_improvement"])
-        if all(a in {x["algo"] for x in entry["algos"]} for a in GAP_ALGOS):
+        if gap_algos:
             lines += _gap_line(entry["gap_closed"], "the final return")
         lines += [
             "",
@@ -192,7 +193,7 @@ def markdown(
                 f"| {algo['algo']} | {_estimate(algo['last_mean_iqm'], algo['last_mean_ci'])} | {algo['last_mean_mean']:.2f} |"
             )
         lines += _improvement_table(entry["probability_of_improvement_last_mean"])
-        if all(a in {x["algo"] for x in entry["algos"]} for a in GAP_ALGOS):
+        if gap_algos:
             lines += _gap_line(entry["gap_closed_last_mean"], f"the mean of the last {entry['last_evaluations']} evaluations")
         if entry["in_run_model_error"]:
             lines += _in_run_table(entry["in_run_model_error"])
