@@ -109,6 +109,24 @@ def test_continue_training_rejects_what_cannot_change(dpc_run, tmp_path, capsys)
     assert not (tmp_path / "logs").exists()
 
 
+def test_checkpoints_leave_a_runs_numbers_unchanged(dpc_run, tmp_path) -> None:
+    # the policy grids add --save-freq to some cells and not to others: a checkpointed run must be the same run
+    th.set_num_threads(1)
+    assert run.main(_argv("Linear", "sac-dpc", tmp_path)) == 0
+    plain = tmp_path / "logs" / "sac-dpc" / f"{LINEAR}_1"
+    assert not list(plain.glob("rl_model_*_steps.zip")) and list(dpc_run.glob("rl_model_*_steps.zip"))
+    checkpointed, uninterrupted = np.load(dpc_run / "evaluations.npz"), np.load(plain / "evaluations.npz")
+    assert list(checkpointed["timesteps"]) == [150, 300]
+    np.testing.assert_array_equal(checkpointed["results"], uninterrupted["results"])
+    errors = [json.loads((folder / "timing.json").read_text())["kstep_errors"] for folder in (dpc_run, plain)]
+    assert errors[0] == errors[1] and len(errors[0]) >= 2
+    models = [th.load(folder / "world_model.pt", map_location="cpu", weights_only=False) for folder in (dpc_run, plain)]
+    for part in ("network", "normalizers"):
+        assert models[0][part].keys() == models[1][part].keys()
+        for name, value in models[0][part].items():
+            assert th.equal(value, models[1][part][name]), (part, name)
+
+
 def test_truncated_agent_zip_is_one_line(dpc_run, tmp_path, capsys) -> None:
     import zipfile
 
