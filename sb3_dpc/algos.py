@@ -25,7 +25,7 @@ from sb3_dpc.callbacks import DPCDynamicsCallback
 from sb3_dpc.envs.termination import TerminationFn
 from sb3_dpc.rollouts import RolloutStrategy, check_rollout_strategy, check_schedule, make_rollout_strategy
 from sb3_dpc.sac_step import critic_frozen_in_actor_loss
-from sb3_dpc.utils import continuation_seed
+from sb3_dpc.utils import WORLD_MODEL_STREAM, continuation_seed, spawned_seed
 from sb3_dpc.world_models import WORLD_MODELS, WorldModel, make_world_model
 
 SelfSACDPC = TypeVar("SelfSACDPC", bound="SACDPC")
@@ -181,7 +181,8 @@ class SACDPC(SAC):
             int(np.prod(self.action_space.shape)),
             self.proxy_dim,
             device=self.device,
-            seed=self.seed,
+            # not the agent's seed itself: torch.manual_seed(seed) (SAC's networks, its action noise) reads those words
+            seed=None if self.seed is None else spawned_seed(self.seed, WORLD_MODEL_STREAM),
             **kwargs,
         )
 

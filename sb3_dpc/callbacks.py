@@ -29,6 +29,7 @@ from sb3_dpc.envs.termination import TerminationFn
 from sb3_dpc.evaluation import kstep_error, oracle_truth
 from sb3_dpc.rollouts.base import RolloutStrategy
 from sb3_dpc.rollouts.mbpo import MBPORollout, check_schedule
+from sb3_dpc.utils import KSTEP_STREAM, ROLLOUT_STREAM
 from sb3_dpc.world_models.base import WorldModel
 
 
@@ -95,7 +96,7 @@ class DPCDynamicsCallback(BaseCallback):
         previous one, from the real states that arrived in between)
     :param kstep_n_starts: real start states (their ``sim_state`` from the buffer) per evaluation
     :param kstep_mc_samples: oracle Monte-Carlo copies per start
-    :param seed: seeds the rollouts
+    :param seed: seeds the rollouts and the k-step evaluation, each from its own child of ``SeedSequence(seed)``
     :param verbose: as SB3's callbacks
     :param rollout_strategy: the host's rollout strategy (default: :class:`MBPORollout` with ``rollout_schedule``)
     :param reference_world_model: optional second model, fitted after ``world_model`` on the same real data with the
@@ -154,9 +155,10 @@ class DPCDynamicsCallback(BaseCallback):
         self.kstep_eval_freq = kstep_eval_freq
         self.kstep_n_starts = kstep_n_starts
         self.kstep_mc_samples = kstep_mc_samples
-        self.rng = np.random.default_rng(seed)
+        # spawned streams: the first training env, seeded with the agent's seed too, draws from default_rng(seed)
+        self.rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(ROLLOUT_STREAM,)))
         # the k-step evaluation draws from its own stream, so measuring the model does not change the training run
-        self.kstep_rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
+        self.kstep_rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(KSTEP_STREAM,)))
         self.model_buffer: ReplayBuffer | None = None
         self.rounds_per_epoch = 1
         self.n_fits = 0

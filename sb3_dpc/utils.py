@@ -16,6 +16,21 @@ def continuation_seed(seed: int, steps: int) -> int:
     return int(np.random.SeedSequence([seed, steps]).generate_state(1)[0])
 
 
+#: the independent random streams an agent seeded ``s`` draws from besides SB3's own (``default_rng(s)`` of the first
+#: training env and of the action space, ``torch.manual_seed(s)``): children of ``SeedSequence(s)``, see ``spawned_seed``
+KSTEP_STREAM, ROLLOUT_STREAM, WORLD_MODEL_STREAM = 0, 1, 2
+
+
+def spawned_seed(seed: int, stream: int) -> int:
+    """
+    The integer seed of child ``stream`` of ``SeedSequence(seed)`` (``SeedSequence(seed).spawn(stream + 1)[stream]``).
+
+    Its random words are independent of ``numpy.random.default_rng(seed)``, of ``torch.manual_seed(seed)`` and of the
+    other children, where seeding two generators with ``seed`` itself gives both the same words.
+    """
+    return int(np.random.SeedSequence(seed, spawn_key=(stream,)).generate_state(1)[0])
+
+
 def is_int(value: Any) -> bool:
     """An integer (Python's or numpy's), not a bool."""
     return isinstance(value, numbers.Integral) and not isinstance(value, bool)

@@ -1,5 +1,6 @@
 import contextlib
 import copy
+import itertools
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -655,7 +656,25 @@ def test_a_continued_run_draws_new_rollout_randomness(monkeypatch: pytest.Monkey
     agent.learn(100, reset_num_timesteps=False)
     assert seeds[0] == 0 and seeds[1] not in (None, 0)
     assert not np.allclose(first_draws[1], first_draws[0])
-    np.testing.assert_array_equal(first_draws[0], np.random.default_rng(0).random(4))
+    # the first learn's rollouts draw from the seed's rollout child, not from default_rng(0), the first env's stream
+    np.testing.assert_array_equal(first_draws[0], np.random.default_rng(np.random.SeedSequence(0, spawn_key=(1,))).random(4))
+
+
+def test_the_agents_streams_are_not_the_first_envs_or_torchs() -> None:
+    """
+    An agent seeded s: SB3 seeds the first training env with default_rng(s) and torch with manual_seed(s); the
+    rollouts, the k-step evaluation and the world model's generator each read other words.
+    """
+    env = make_vec_env(LINEAR_ENV_ID, n_envs=1, seed=0)
+    agent = SACDPC("MlpPolicy", env, world_model="naive", seed=3, device="cpu", **TINY_AGENT)
+    callback = agent.make_dynamics_callback()
+    env_draws = np.random.default_rng(3).random(8)
+    draws = [callback.rng.random(8), callback.kstep_rng.random(8)]
+    for first, second in itertools.combinations([env_draws, *draws], 2):
+        assert not np.isin(first, second).any()
+    model_seed = agent.world_model._generator.initial_seed()
+    model_draws = th.rand(8, generator=th.Generator().manual_seed(model_seed))
+    assert not th.isin(model_draws, th.rand(8, generator=th.Generator().manual_seed(3))).any()
 
 
 def test_an_env_without_a_termination_function_is_refused() -> None:
