@@ -401,7 +401,9 @@ class DPCDynamicsCallback(BaseCallback):
             {"reference_": self.reference_world_model} if self.reference_world_model is not None else {}
         )
         errors = {}
+        # one seed per evaluation, the same for both models: their errors are compared on the same sampling draws
+        sampling_seed = int(self.kstep_rng.integers(2**31))
         for prefix, model in models.items():
-            mse = kstep_error(model, truth).mse
+            mse = kstep_error(model, truth, seed=sampling_seed).mse
             errors |= {f"{prefix}kstep_error_1": float(mse[0]), f"{prefix}kstep_error_{self.kstep_horizon}": float(mse[-1])}
         return errors

@@ -280,8 +280,11 @@ def test_a_reference_model_is_fitted_beside_and_scored_on_the_same_truth(tmp_pat
     scored: list = []
     original_error = callbacks_module.kstep_error
 
-    def recording_error(model, truth):
-        scored.append((model, truth, original_error(model, truth)))
+    seeds: list[int] = []
+
+    def recording_error(model, truth, seed):
+        seeds.append(seed)
+        scored.append((model, truth, original_error(model, truth, seed=seed)))
         return scored[-1][2]
 
     monkeypatch.setattr(callbacks_module, "kstep_error", recording_error)
@@ -296,6 +299,8 @@ def test_a_reference_model_is_fitted_beside_and_scored_on_the_same_truth(tmp_pat
     # both models on one truth per evaluation: the same start states and actions
     assert [model for model, _, _ in scored] == [agent.world_model, agent.reference_world_model] * 2
     assert scored[0][1] is scored[1][1] and scored[2][1] is scored[3][1]
+    # and the same sampling draws for both, new ones at every evaluation
+    assert seeds[0] == seeds[1] and seeds[2] == seeds[3] and seeds[0] != seeds[2]
     # what the callback logs is the benchmark's error: its first and its last (5th) step
     for entry, (_, _, own), (_, _, reference) in zip(errors, scored[::2], scored[1::2], strict=True):
         assert len(own.mse) == len(reference.mse) == 5
@@ -658,6 +663,8 @@ def test_a_continued_run_draws_new_rollout_randomness(monkeypatch: pytest.Monkey
     assert not np.allclose(first_draws[1], first_draws[0])
     # the first learn's rollouts draw from the seed's rollout child, not from default_rng(0), the first env's stream
     np.testing.assert_array_equal(first_draws[0], np.random.default_rng(np.random.SeedSequence(0, spawn_key=(1,))).random(4))
+    # a continued zoo run reseeds its envs with the callback's new seed (experiment.py): still another stream
+    assert not np.isin(first_draws[1], np.random.default_rng(seeds[1]).random(4)).any()
 
 
 def test_the_agents_streams_are_not_the_first_envs_or_torchs() -> None:
@@ -665,7 +672,7 @@ def test_the_agents_streams_are_not_the_first_envs_or_torchs() -> None:
     An agent seeded s: SB3 seeds the first training env with default_rng(s) and torch with manual_seed(s); the
     rollouts, the k-step evaluation and the world model's generator each read other words.
     """
-    env = make_vec_env(LINEAR_ENV_ID, n_envs=1, seed=0)
+    env = make_vec_env(LINEAR_ENV_ID, n_envs=1, seed=3)
     agent = SACDPC("MlpPolicy", env, world_model="naive", seed=3, device="cpu", **TINY_AGENT)
     callback = agent.make_dynamics_callback()
     env_draws = np.random.default_rng(3).random(8)
