@@ -26,7 +26,11 @@ MAIN_JOB = ["--env", "Hopper", "--algo", "sac-dpc", "--preset", "cpu"]
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", required=True, help="the JSON file to write")
-    parser.add_argument("--machine", default="2-core CPU, the run's default --threads (2), nothing else running")
+    parser.add_argument(
+        "--machine",
+        default="2-core CPU, the run's default --threads (2), nothing else running",
+        help="what ran beside it, in words (the CPU, cores and threads are in the run's timing: timing.machine)",
+    )
     parser.add_argument("--log-folder", default=None, help="where the run folder goes (default: a temporary folder)")
     args = parser.parse_args()
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()

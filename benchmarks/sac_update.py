@@ -106,6 +106,8 @@ def main() -> None:
     parser.add_argument("--variant", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--floor-threads", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    from sb3_dpc.utils import machine
+
     if args.floor_threads is not None:
         print(json.dumps(compute_floor(args.floor_threads)))
         return
@@ -116,6 +118,8 @@ def main() -> None:
         "# One SAC gradient step (SB3 SAC.train, batch 256, 2 x 256 x 256 critics, Hopper), ms",
         "",
         "Command: `python benchmarks/sac_update.py " + shlex.join(sys.argv[1:]) + "`",
+        "",
+        "Machine: {cpu}, {cores} cores, torch {torch}".format(**machine()),
         "",
         f"| variant | ms per gradient step (median of {args.repeats}) | / plain 1 thread | all runs | warm-up s |",
         "|---|---|---|---|---|",

@@ -1,8 +1,10 @@
-"""Small shared helpers: typed ``key:value`` parsing for the CLIs and atomic file writes."""
+"""Small shared helpers: seeds of the random streams, typed ``key:value`` parsing for the CLIs, atomic file writes and
+the machine a wall clock was measured on."""
 
 import json
 import numbers
 import os
+import platform
 import tempfile
 from collections.abc import Sequence
 from typing import Any
@@ -87,3 +89,39 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
 def atomic_write_json(path: str | os.PathLike[str], payload: Any) -> None:
     """JSON version of :func:`atomic_write_text`."""
     atomic_write_text(path, json.dumps(payload, indent=1) + "\n")
+
+
+#: where :func:`machine` reads the CPU on Linux
+CPUINFO = "/proc/cpuinfo"
+
+
+def machine() -> dict[str, Any]:
+    """
+    The machine this process runs on, as timings record it: the CPU (``/proc/cpuinfo``'s model name with its family
+    and model numbers on Linux, since one model name such as "AMD EPYC" covers several generations; else
+    ``platform.processor()``), its logical cores, torch's intra-op threads and version, and the host name.
+
+    Wall clocks are comparable only between runs on one machine (``results/perf/machines.md``).
+    """
+    import torch as th
+
+    fields: dict[str, str] = {}
+    try:
+        with open(CPUINFO) as handle:
+            for line in handle:
+                key, _, value = line.partition(":")
+                if not key.strip():
+                    break  # the first processor's block ends at its blank line
+                fields.setdefault(key.strip(), value.strip())
+    except OSError:
+        pass
+    cpu = fields.get("model name") or platform.processor() or platform.machine()
+    if "cpu family" in fields and "model" in fields:
+        cpu = f"{cpu} (family {fields['cpu family']}, model {fields['model']})"
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "torch_threads": th.get_num_threads(),
+        "torch": th.__version__,
+        "host": platform.node(),
+    }

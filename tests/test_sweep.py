@@ -4,11 +4,13 @@ import os
 import numpy as np
 import pytest
 import ray
+import torch as th
 import yaml
 from agents import tiny_sac
 from stable_baselines3 import SAC
 from terminal import run_in_terminal
 
+from sb3_dpc import utils
 from sb3_dpc.algos import SACDPC
 from sb3_dpc.experiments import aggregate
 from sb3_dpc.experiments.cells import COMPLETE_FILE, Cell, execute_cell, resume_point, run_chain
@@ -368,6 +370,42 @@ def test_each_algos_ci_is_its_own_and_the_report_says_what_it_cannot_estimate(tm
     assert "one run: no CI" in text and "P(X > Y)" in text
 
 
+def test_the_report_counts_the_runs_timed_on_each_machine(tmp_path) -> None:
+    _synthetic_sweep(tmp_path, {"sac-dpc": [1.0, 2.0], "sac-mbpo": [0.0]})
+    fast = {"cpu": "Fast CPU", "cores": 2, "torch_threads": 2, "torch": "2.13.0", "host": "a"}
+    slow = {**fast, "cpu": "Slow CPU", "host": "b"}
+    chain = [{"run": "T_1", "from": 0, "to": 100, "wall_seconds": 1.0, "machine": fast},
+             {"run": "T_2", "from": 100, "to": 150, "wall_seconds": 1.0, "machine": slow},
+             {"run": "T_3", "from": 150, "to": 200, "wall_seconds": 1.0, "machine": fast}]  # fmt: skip
+    timings = {"sac-dpc-seed0": {"machine": fast}, "sac-dpc-seed1": {"segments": chain}}  # sac-mbpo: not recorded
+    for cell, extra in timings.items():
+        path = tmp_path / "rows" / f"T-{cell}.json"
+        row = json.loads(path.read_text())
+        path.write_text(json.dumps({**row, "timing": {**row["timing"], **extra}}))
+    write_report(tmp_path, reps=50, command="report")
+    (entry,) = json.loads((tmp_path / "report" / "report.json").read_text())["groups"]
+    fast_label, slow_label = "Fast CPU, 2 cores, 2 torch threads", "Slow CPU, 2 cores, 2 torch threads"
+    assert entry["machines"] == {fast_label: 2, slow_label: 1, "not recorded": 1}  # the chain once per machine
+    text = (tmp_path / "report" / "report.md").read_text()
+    assert f"a continued run once per machine it ran on): {fast_label}: 2; {slow_label}: 1; not recorded: 1." in text
+
+
+def test_machine_names_the_cpu_generation_and_the_torch_threads(tmp_path, monkeypatch) -> None:
+    block = "processor\t: {n}\nvendor_id\t: AuthenticAMD\ncpu family\t: {family}\nmodel\t\t: 1\nmodel name\t: AMD EPYC\n\n"
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text(block.format(n=0, family=25) + block.format(n=1, family=23))  # the first processor's counts
+    monkeypatch.setattr(utils, "CPUINFO", str(cpuinfo))
+    threads = th.get_num_threads()
+    try:
+        th.set_num_threads(1)
+        one = utils.machine()
+    finally:
+        th.set_num_threads(threads)
+    assert one["cpu"] == "AMD EPYC (family 25, model 1)" and one["torch_threads"] == 1
+    monkeypatch.setattr(utils, "CPUINFO", str(tmp_path / "absent"))
+    assert utils.machine()["cpu"]  # elsewhere: platform's name of the processor
+
+
 def test_in_run_model_error_table_takes_the_evaluation_nearest_each_step(tmp_path) -> None:
     _synthetic_sweep(tmp_path, {"sac-dpc": [1.0, 2.0], "sac": [0.0, 0.0]})
     series = {  # seed -> (timesteps, kstep_error_1) of the held-out errors the run logged
@@ -533,6 +571,8 @@ def test_interrupted_cell_with_checkpoints_continues_from_its_latest(tmp_path, m
     assert "-i " in row["continued_with"][0] and "rl_model_500_steps.zip -n 100 " in row["continued_with"][0]
     timing = row["timing"]
     assert timing["n_timesteps"] == 600 and [(s["from"], s["to"]) for s in timing["segments"]] == [(0, 500), (500, 600)]
+    here = {**utils.machine(), "torch_threads": cell.threads}  # both parts ran here, at the cell's threads
+    assert [s["machine"] for s in timing["segments"]] == [here, here]
     first_timing = json.loads((first.path / "rl_model_timing_500_steps.json").read_text())
     assert timing["wall_seconds"] == pytest.approx(first_timing["wall_seconds"] + timing["segments"][1]["wall_seconds"])
     second = run_chain(folder)[1]

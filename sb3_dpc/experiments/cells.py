@@ -263,10 +263,11 @@ def _chain_results(runs: list[RunFolder], last_timing: dict[str, Any]) -> dict[s
     timing: dict[str, Any] = {key: sum(t[key] for t in timings) for key in _ADDED_TIMING if key in last_timing}
     if "kstep_errors" in last_timing:
         timing["kstep_errors"] = [entry for t in timings for entry in t["kstep_errors"]]
-    timing["segments"] = [
-        {"run": run.path.name, "from": start, "to": start + t["n_timesteps"], "wall_seconds": t["wall_seconds"]}
+    timing["segments"] = [  # each with the machine it ran on (None: a run from before timings recorded it)
+        {"run": run.path.name, "from": start, "to": start + t["n_timesteps"], "wall_seconds": t["wall_seconds"],
+         "machine": t.get("machine")}
         for run, start, t in zip(runs, starts, timings, strict=True)
-    ]
+    ]  # fmt: skip
     result["timing"] = timing
     return result
 

@@ -6,8 +6,9 @@ Every table and figure of a sweep, from its rows alone (``<sweep>/rows/*.json`` 
 Training rows: ``report.md`` (per task: IQM of the final deployed return with stratified-bootstrap 95 % CIs, the
 probability of improvement of sac-dpc over sac-mbpo and over sac-mbpo-oracle, the share of the sac-mbpo →
 sac-mbpo-oracle gap sac-dpc closes, all again on the mean of each run's last ``--last-evals`` evaluations, wall clock
-per env step, the world model's error inside the runs at the Table 3 steps and averaged over each run with bridge /
-naive per host, the runs that end early, the cells left out with why and the grid's cells without a row yet),
+per env step and the machines it was measured on, the world model's error inside the runs at the Table 3 steps and
+averaged over each run with bridge / naive per host, the runs that end early, the cells left out with why and the grid's
+cells without a row yet),
 ``report.json`` (the same numbers), ``learning_curves.png`` (IQM with 95 % CI bands) and
 ``performance_profiles.png``. Model-error rows: ``model_error.md`` (the tables of ``python -m sb3_dpc.model_error``).
 """
@@ -62,6 +63,29 @@ def _timing(runs: list[dict[str, Any]]) -> dict[str, float]:
     }
 
 
+#: the machine label of a timing written before timings recorded their machine
+UNRECORDED_MACHINE = "not recorded"
+
+
+def machine_label(machine: dict[str, Any] | None) -> str:
+    """``"<cpu>, <cores> cores, <threads> torch threads"`` of a timing's ``machine``."""
+    if machine is None:
+        return UNRECORDED_MACHINE
+    return f"{machine['cpu']}, {machine['cores']} cores, {machine['torch_threads']} torch threads"
+
+
+def machine_counts(runs: list[dict[str, Any]]) -> dict[str, int]:
+    """How many runs were timed on each machine; a continued run (``timing.segments``) once per machine it ran on."""
+    counts: dict[str, int] = {}
+    for row in runs:
+        timing = row["timing"]
+        segments = timing.get("segments", [timing])
+        machines = [segment.get("machine") for segment in segments]
+        for label in dict.fromkeys(machine_label(machine) for machine in machines):
+            counts[label] = counts.get(label, 0) + 1
+    return counts
+
+
 def summarise(
     groups: list[Group], reps: int, seed: int, in_run_from: int = IN_RUN_MEAN_FROM, last: int = LAST_EVALUATIONS
 ) -> list[dict[str, Any]]:
@@ -108,6 +132,7 @@ def summarise(
         means = in_run_error_means(group, in_run_from)
         out.append({
             "env": group.env, "variant": group.variant, "algos": algos, "probability_of_improvement": improvement,
+            "machines": machine_counts([row for runs in group.runs.values() for row in runs]),
             "last_evaluations": last, "probability_of_improvement_last_mean": last_improvement, "short_runs": short,
             "gap_closed": gap_closed({a: v[0] for a, v in iqm.items()}),
             "gap_closed_last_mean": gap_closed({a: v[0] for a, v in last_iqm.items()}),
@@ -169,6 +194,7 @@ def markdown(
                 f"| {algo['mean']:.2f} | {algo['ms_per_env_step']:.1f} | {algo['model_fit_seconds']:.1f} | "
                 f"{algo['rollout_seconds']:.1f} |"
             )
+        lines += _machines_line(entry["machines"])
         if entry["short_runs"]:
             runs = ", ".join(f"{r['algo']} seed {r['seed']} ({r['final_step']})" for r in entry["short_runs"])
             lines += [
@@ -209,6 +235,12 @@ def markdown(
         lines += [f"- {cell}" for cell in not_run]
         lines.append("")
     return "\n".join(lines)
+
+
+def _machines_line(machines: dict[str, int]) -> list[str]:
+    """Where the wall clocks above were measured: they compare only between runs on one machine."""
+    counts = "; ".join(f"{label}: {n}" for label, n in machines.items())
+    return ["", f"Wall clock measured on (runs per machine; a continued run once per machine it ran on): {counts}."]
 
 
 def _improvement_table(pairs: list[dict[str, Any]]) -> list[str]:

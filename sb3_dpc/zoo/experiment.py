@@ -22,7 +22,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from sb3_dpc.algos import ALGOS, SACDPC
 from sb3_dpc.envs.registration import resolve_env_id
 from sb3_dpc.hyperparams import RUN_KEYS, check_keys, check_values, config_path, load_hyperparams, merge_params
-from sb3_dpc.utils import atomic_write_json, atomic_write_text, continuation_seed
+from sb3_dpc.utils import atomic_write_json, atomic_write_text, continuation_seed, machine
 from sb3_dpc.zoo.agents import build_agent, load_agent, load_replay_buffer
 from sb3_dpc.zoo.callbacks import AtomicCheckpointCallback, AtomicEvalCallback, AtomicSaveVecNormalizeCallback, atomic_save
 from sb3_dpc.zoo.deployment import open_run
@@ -180,7 +180,7 @@ def _callbacks(
                 name_prefix=CHECKPOINT_PREFIX,
                 save_replay_buffer=save_replay_buffer,
                 save_vecnormalize=True,
-                timing_fn=world_model_timing,
+                timing_fn=run_timing,
                 verbose=verbose,
             )
         )
@@ -195,7 +195,13 @@ def _save(agent: SAC, run: RunFolder, resolved: dict[str, Any], save_replay_buff
         atomic_save(agent.get_vec_normalize_env().save, run.vecnormalize_file)
     if isinstance(agent, SACDPC):
         agent.world_model.save(run.world_model_file)
-    atomic_write_json(run.timing_file, {**timing, **world_model_timing(agent)})
+    atomic_write_json(run.timing_file, {**timing, **run_timing(agent)})
+
+
+def run_timing(agent: SAC) -> dict[str, Any]:
+    """What ``timing.json`` records besides the wall clock: the machine (:func:`~sb3_dpc.utils.machine`) and, for a
+    model-based agent, :func:`world_model_timing`."""
+    return {"machine": machine(), **world_model_timing(agent)}
 
 
 def world_model_timing(agent: SAC) -> dict[str, Any]:

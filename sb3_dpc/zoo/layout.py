@@ -11,7 +11,7 @@ The RL Zoo's run-folder layout, so that rl_zoo3's loaders and plotting scripts r
                                 rl_model_replay_buffer_<k>_steps.pkl (--save-replay-buffer; the latest two kept)
         replay_buffer.pkl       the real replay buffer (--save-replay-buffer)
         world_model.pt          the world model alone (model-based algos)
-        timing.json             wall time and its split
+        timing.json             wall time and its split, and the machine (CPU, cores, torch threads)
         <env_id>/
             args.yml            the command-line arguments
             config.yml          the resolved hyperparameters
