@@ -169,7 +169,18 @@ def main() -> None:
         command = "python benchmarks/profile_loop.py " + shlex.join(sys.argv[1:])
         if os.environ.get("PYTHONPATH"):
             command = f"PYTHONPATH={os.environ['PYTHONPATH']} {command}"
-        _atomic_json(out, {"label": args.label, "command": command, "rows": rows})
+        _atomic_json(out, {"label": args.label, "command": command, "machine": _machine(args.threads), "rows": rows})
+
+
+def _machine(threads: int) -> dict[str, Any]:
+    """
+    The machine as ``sb3_dpc.utils.machine()`` of this script's own checkout names it, in a fresh process (the checkout
+    being profiled may predate that function), with the runs' torch threads.
+    """
+    code = "import json; from sb3_dpc.utils import machine; print(json.dumps(machine()))"
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    result = subprocess.run([sys.executable, "-c", code], check=True, stdout=subprocess.PIPE, text=True, env=env)
+    return {**json.loads(result.stdout), "torch_threads": threads}
 
 
 def write_report(profiles: list[dict[str, Any]], out: Path, argv: list[str]) -> None:
@@ -178,6 +189,9 @@ def write_report(profiles: list[dict[str, Any]], out: Path, argv: list[str]) -> 
     speeds: dict[str, dict[str, float]] = {}
     for profile in profiles:
         lines += [f"## {profile['label']}", "", f"Command: `{profile['command']}`", ""]
+        machine = profile.get("machine")
+        named = "{cpu}, {cores} cores, {torch_threads} torch threads, torch {torch}".format(**machine) if machine else None
+        lines += [f"Machine: {named or 'not recorded'}", ""]
         lines += ["| algo | env steps/s | ms / env step | " + " | ".join(PARTS + ("other",)) + " |"]
         lines += ["|---|---|---|" + "---|" * (len(PARTS) + 1)]
         speeds[profile["label"]] = {}
