@@ -1,8 +1,10 @@
-# sac-dpc at laptop scale: SAC on the bridge world model's rollouts. 22.9 minutes per run on a 2-core machine (one
-# full run, nothing else running: results/policy/main_job_20k_current.json; 16.5 on a faster machine in an earlier
-# session, where the first 2 000 steps ran at 21.7-22.2 env steps/s on both cores, results/perf/main_job.md, and
-# 15.6-16.2 on one, results/perf/profile.md) (20k env steps, 5 SAC updates per step, 5k-row rollouts, 5-member 3x200
-# world model refitted on at most 76.8k rows (300 x 256-row minibatches; the bridge: 150 x 512) every 250 steps).
+# sac-dpc at laptop scale: SAC on the bridge world model's rollouts. 22.9-27.5 minutes per run on a 2-core machine,
+# nothing else running (measured full runs of `python -m sb3_dpc.run --env Hopper --algo sac-dpc --preset cpu`:
+# 22.9 at bbfa878, results/policy/main_job_20k_bbfa878.json; 25.7 at abc62ba on an AMD EPYC Zen 3,
+# main_job_20k_abc62ba.json; 27.5 at c2489b6 on another EPYC, main_job_20k_rerun.json; 63.5 with a grid cell on the
+# other core, main_job_20k_current.json; which machine ran what: results/perf/machines.md) (20k env steps, 5 SAC
+# updates per step, 5k-row rollouts, 5-member 3x200 world model refitted on at most 76.8k rows (300 x 256-row
+# minibatches; the bridge: 150 x 512) every 250 steps).
 # The full-scale MBPO settings are in ../sac-dpc.yml.
 # refit_warm_steps 50: every refit after the bridge's warm start begins with 50 steps of the (s, a, w) regression; in the
 # SB3 loop it cut the bridge's in-run 1-step error from 2.45x / 1.85x to 0.71x / 0.78x a naive model fitted beside it
