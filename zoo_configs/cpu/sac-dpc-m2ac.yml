@@ -2,9 +2,10 @@
 # CPU settings of ./sac-mbpo.yml (20k env steps, 5 SAC updates per step, 5k-row rollouts, 5-member 3x200 world model
 # refitted on at most 76.8k rows (300 x 256-row minibatches; the bridge: 150 x 512) every 250 steps) with the host's
 # own rollout rules (rollout_kwargs -> the rollout strategy); the full-scale settings are in ../sac-dpc-m2ac.yml.
-# Time, measured: about 32 minutes per 20k-step run on one core with a second run on the other (95.9 ms per env
-# step, the mean of three 30k-step Hopper runs in results/model_error/table3_hosts/report.md); 15.3 env steps/s over the first 2 000
-# steps on one core (results/perf/profile.md).
+# Time, measured: about 32 minutes per 20k-step run on one core under mixed load (a second run on the other core, for
+# some runs a third job; 95.9 ms per env step, the mean of three 30k-step Hopper runs in
+# results/model_error/table3_hosts/report.md); 15.3 env steps/s over the first 2 000 steps on one core
+# (results/perf/profile.md).
 # refit_warm_steps 50: every refit after the bridge's warm start begins with 50 steps of the (s, a, w) regression; in the
 # SB3 loop it cut the bridge's in-run 1-step error from 2.45x / 1.85x to 0.71x / 0.78x a naive model fitted beside it
 # (Hopper, seeds 0 / 1, 7k-15k steps; results/policy/in_run_reference/).

@@ -3,9 +3,10 @@
 # world model refitted on at most 76.8k rows (300 x 256-row minibatches; the bridge: 150 x 512) every 250 steps) with
 # the host's own rollout rules (rollout_kwargs -> the rollout strategy); the full-scale settings are in
 # ../sac-m2ac.yml.
-# Time, measured: about 32 minutes per 20k-step run on one core with a second run on the other (95.1 ms per env
-# step, the mean of three 30k-step Hopper runs in results/model_error/table3_hosts/report.md); 15.1 env steps/s over the first 2 000
-# steps on one core (results/perf/profile.md).
+# Time, measured: about 32 minutes per 20k-step run on one core under mixed load (a second run on the other core, for
+# some runs a third job; 95.1 ms per env step, the mean of three 30k-step Hopper runs in
+# results/model_error/table3_hosts/report.md); 15.1 env steps/s over the first 2 000 steps on one core
+# (results/perf/profile.md).
 default: &cpu-defaults
   policy: MlpPolicy
   n_timesteps: 20000

@@ -3,9 +3,10 @@
 # rollouts, 5-member 3x200 world model refitted on at most 76.8k rows (300 x 256-row minibatches; the bridge: 150 x
 # 512) every 250 steps) with the host's own rollout rules (rollout_kwargs -> the rollout strategy); the full-scale
 # settings are in ../sac-macura.yml.
-# Time, measured: about 39 minutes per 20k-step run on one core with a second run on the other (115.5 ms per env
-# step, the mean of three 30k-step Hopper runs in results/model_error/table3_hosts/report.md); 17.5 env steps/s over the first 2 000
-# steps on one core (results/perf/profile.md).
+# Time, measured: about 39 minutes per 20k-step run on one core under mixed load (a second run on the other core, for
+# some runs a third job; 115.5 ms per env step, the mean of three 30k-step Hopper runs in
+# results/model_error/table3_hosts/report.md); 17.5 env steps/s over the first 2 000 steps on one core
+# (results/perf/profile.md).
 default: &cpu-defaults
   policy: MlpPolicy
   n_timesteps: 20000

@@ -1,9 +1,9 @@
 # sac-mbpo at laptop scale: SAC on the naive (confounded) MBPO ensemble's rollouts (20k env steps, 5 SAC updates per
 # step, 5k-row rollouts, 5-member 3x200 world model refitted on at most 76.8k rows (300 x 256-row minibatches; the
 # bridge: 150 x 512) every 250 steps). The full-scale MBPO settings are in ../sac-mbpo.yml.
-# Time, measured: 87.3 ms per env step over the 60k-step Hopper runs of results/policy/hopper_60k/report.md (one
-# core each, two runs at a time; at that rate 29 minutes for 20k steps); 16.7-16.9 env steps/s over the first
-# 2 000 steps on one core (results/perf/profile.md).
+# Time, measured: 87.3 ms per env step over the 60k-step Hopper runs of results/policy/hopper_60k/report.md (one core
+# each, mixed load: two runs at a time, some with a third job beside them; at that rate 29 minutes for 20k steps);
+# 16.7-16.9 env steps/s over the first 2 000 steps on one core (results/perf/profile.md).
 default: &cpu-defaults
   policy: MlpPolicy
   n_timesteps: 20000
