@@ -29,8 +29,8 @@ from sb3_dpc.envs.termination import TerminationFn
 from sb3_dpc.evaluation import kstep_error, oracle_truth
 from sb3_dpc.rollouts.base import RolloutStrategy
 from sb3_dpc.rollouts.mbpo import MBPORollout, check_schedule
-from sb3_dpc.utils import KSTEP_STREAM, ROLLOUT_STREAM
-from sb3_dpc.world_models.base import WorldModel
+from sb3_dpc.utils import KSTEP_STREAM, ROLLOUT_STREAM, check_number
+from sb3_dpc.world_models.base import WorldModel, check_fit_budget
 
 
 class NormalizedObsPolicy:
@@ -134,9 +134,13 @@ class DPCDynamicsCallback(BaseCallback):
             ("model_retain_epochs", model_retain_epochs),
             ("kstep_horizon", kstep_horizon),
             ("kstep_eval_freq", kstep_eval_freq),
+            ("kstep_n_starts", kstep_n_starts),
         ):
-            if value < 1:
-                raise ValueError(f"{name} must be >= 1, got {value}")
+            check_number(name, value, 1, integer=True)
+        check_number("kstep_mc_samples", kstep_mc_samples, 2, integer=True, what=" (the oracle's mean and its spread)")
+        if learning_starts is not None:
+            check_number("learning_starts", learning_starts, 0, integer=True, what=" or None (the agent's)")
+        check_fit_budget(fit_kwargs or {})
         if reference_world_model is not None and (reference_world_model is world_model or oracle_env is None):
             raise ValueError("reference_world_model must be a second model (not world_model itself) and needs oracle_env")
         self.world_model = world_model

@@ -57,6 +57,78 @@ def make_env(task: str, confounding: str, episode_length: int, env_kwargs: dict[
     return gym.make(resolve_env_id(task), max_episode_steps=episode_length, **kwargs)
 
 
+#: the columns that name one row of the benchmark (one model's error at one cell, size, horizon and seed)
+ROW_KEY = ("task", "confounding", "model", "n_steps", "horizon", "seed")
+
+
+def _model_spec(
+    model_name: str, model_kwargs: dict[str, dict[str, Any]], variants: dict[str, tuple[str, dict[str, Any]]]
+) -> tuple[str, dict[str, Any]]:
+    """The world model kind and constructor kwargs of one of the benchmark's models (see :func:`run_benchmark`)."""
+    kind, extra = variants.get(model_name, ("naive" if model_name == "oracle" else model_name, {}))
+    kwargs = model_kwargs.get(kind, {})
+    if kind == "adjusted":
+        kwargs = {**model_kwargs.get("naive", {}), **kwargs}
+    return kind, {**kwargs, **extra}
+
+
+def check_benchmark(
+    tasks: Sequence[str],
+    confoundings: Sequence[str],
+    seeds: Sequence[int],
+    n_steps: Sequence[int],
+    horizons: Sequence[int],
+    models: Sequence[str] = MODELS,
+    env_kwargs: dict[str, Any] | None = None,
+    model_kwargs: dict[str, dict[str, Any]] | None = None,
+    protocol: str = "monte_carlo",
+    episode_length: int = 200,
+    variants: dict[str, tuple[str, dict[str, Any]]] | None = None,
+    **_: Any,
+) -> None:
+    """
+    Check a benchmark grid before anything is collected: names, duplicates, and each task's env and each model built
+    once with the given kwargs (the arguments as :func:`run_benchmark`'s; others are ignored).
+
+    :raises ValueError: bad input, named with what is allowed
+    """
+    env_kwargs, model_kwargs, variants = env_kwargs or {}, model_kwargs or {}, variants or {}
+    for label, (kind, _) in variants.items():
+        if label in MODELS or kind not in ("naive", "adjusted", "dpc"):
+            raise ValueError(
+                f"variant {label!r}: the label must not be one of {MODELS} and its model one of naive, adjusted, dpc "
+                f"(got {kind!r})"
+            )
+    unknown = sorted(set(models) - set(MODELS) - set(variants))
+    if unknown:
+        raise ValueError(f"unknown model(s) {unknown}; allowed: {MODELS} or a variant's label")
+    for structure in confoundings:
+        if structure not in CONFOUNDING_STRUCTURES:
+            raise ValueError(f"confounding must be one of {CONFOUNDING_STRUCTURES}, got {structure!r}")
+    if min(n_steps) < 1 or min(horizons) < 1:
+        raise ValueError("n_steps and horizons must be >= 1")
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
+    for name, values in (("tasks", tasks), ("confoundings", confoundings), ("seeds", seeds), ("n_steps", n_steps),
+                         ("horizons", horizons), ("models", models)):  # fmt: skip
+        if len(set(values)) < len(values):
+            raise ValueError(f"{name} names a value twice ({list(values)}); give each once (a repeat is not a seed)")
+    for task in tasks:
+        for structure in confoundings:
+            try:
+                env = make_env(task, structure, episode_length, env_kwargs)
+            except TypeError as error:
+                raise ValueError(f"env kwargs {env_kwargs} rejected by {resolve_env_id(task)}: {error}") from error
+            dims = env.observation_space.shape[0], env.action_space.shape[0], env.unwrapped.confounding.proxy_dim
+            env.close()
+            for model_name in models:
+                kind, kwargs = _model_spec(model_name, model_kwargs, variants)
+                try:
+                    make_world_model(kind, *dims, **kwargs)
+                except (TypeError, ValueError) as error:
+                    raise ValueError(f"the {model_name} model's kwargs {kwargs}: {error}") from error
+
+
 def run_benchmark(
     tasks: Sequence[str],
     confoundings: Sequence[str],
@@ -93,22 +165,9 @@ def run_benchmark(
         sequences (e.g. a trained agent's deterministic actions, as the SB3 loop evaluates); default the data's actions
     """
     env_kwargs, model_kwargs, variants = env_kwargs or {}, model_kwargs or {}, variants or {}
-    for label, (kind, _) in variants.items():
-        if label in MODELS or kind not in ("naive", "adjusted", "dpc"):
-            raise ValueError(
-                f"variant {label!r}: the label must not be one of {MODELS} and its model one of naive, adjusted, dpc "
-                f"(got {kind!r})"
-            )
-    unknown = sorted(set(models) - set(MODELS) - set(variants))
-    if unknown:
-        raise ValueError(f"unknown model(s) {unknown}; allowed: {MODELS} or a variant's label")
-    for structure in confoundings:
-        if structure not in CONFOUNDING_STRUCTURES:
-            raise ValueError(f"confounding must be one of {CONFOUNDING_STRUCTURES}, got {structure!r}")
-    if min(n_steps) < 1 or min(horizons) < 1:
-        raise ValueError("n_steps and horizons must be >= 1")
-    if protocol not in PROTOCOLS:
-        raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
+    check_benchmark(
+        tasks, confoundings, seeds, n_steps, horizons, models, env_kwargs, model_kwargs, protocol, episode_length, variants
+    )
     max_steps, max_horizon = max(n_steps), max(horizons)
     rows: list[dict[str, Any]] = []
     total = len(tasks) * len(confoundings) * len(seeds) * len(models) * len(n_steps)
@@ -131,11 +190,7 @@ def run_benchmark(
                     obs_dim, action_dim = env.observation_space.shape[0], env.action_space.shape[0]
                     proxy_dim = data["confounded"].transitions.proxy_w.shape[1]
                     for model_name in models:
-                        kind, extra = variants.get(model_name, ("naive" if model_name == "oracle" else model_name, {}))
-                        kwargs = model_kwargs.get(kind, {})
-                        if kind == "adjusted":
-                            kwargs = {**model_kwargs.get("naive", {}), **kwargs}
-                        kwargs = {**kwargs, **extra}
+                        kind, kwargs = _model_spec(model_name, model_kwargs, variants)
                         source = data["unconfounded" if model_name == "oracle" else "confounded"].transitions
                         for n in n_steps:
                             bar.set_postfix_str(f"{task} {structure} seed={seed} {model_name} n={n}")
@@ -357,17 +412,22 @@ def main(argv: list[str] | None = None) -> int:
             rows = [row for path in args.report_from for row in json.loads(Path(path).read_text()) if not row.get("aggregate")]
         except (OSError, json.JSONDecodeError) as error:
             parser.error(f"--report-from: {error}")
+        keys = [tuple(row[key] for key in ROW_KEY) for row in rows]
+        repeated = sorted({key for key in keys if keys.count(key) > 1})
+        if repeated:
+            example = dict(zip(ROW_KEY, repeated[0], strict=True))
+            parser.error(f"--report-from: the files give {len(repeated)} rows twice, e.g. {example}")
         n_steps = sorted({row["n_steps"] for row in rows})
         horizons = sorted({row["horizon"] for row in rows})
         return _write_outputs(rows, n_steps, horizons, args, command)
+    seeds = list(range(args.seeds))
     try:
         kwargs = benchmark_kwargs(args)
-        for task in args.task:
-            resolve_env_id(task)
+        check_benchmark(args.task, args.confounding, seeds, **kwargs)
     except ValueError as error:
         parser.error(str(error))
     th.set_num_threads(args.threads)
-    rows = run_benchmark(args.task, args.confounding, seeds=list(range(args.seeds)), progress=not args.no_progress, **kwargs)
+    rows = run_benchmark(args.task, args.confounding, seeds=seeds, progress=not args.no_progress, **kwargs)
     return _write_outputs(rows, args.n_steps, args.horizons, args, command)
 
 

@@ -35,6 +35,7 @@ import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from sb3_dpc.cli import int_at_least, positive_float, positive_int  # noqa: E402
 from sb3_dpc.ope.data import CODINGS, DEFAULT_RHC_PATH, OUTCOMES, Table, encode_rhc, read_rhc_csv, rhc_outcome  # noqa: E402
 from sb3_dpc.ope.estimators import (  # noqa: E402
     ESTIMATORS,
@@ -69,9 +70,9 @@ def make_parser() -> argparse.ArgumentParser:
         prog="python -m sb3_dpc.rhc", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--data", type=Path, default=DEFAULT_RHC_PATH, help="the RHC csv (default: %(default)s)")
-    parser.add_argument("--proxies", type=int, nargs="+", help="proxy-set sizes (even; default 2 4 6 8)")
+    parser.add_argument("--proxies", type=positive_int, nargs="+", help="proxy-set sizes (even; default 2 4 6 8)")
     parser.add_argument(
-        "--selection", choices=SELECTIONS, default="seed", help="rank proxies as the seed chose them, or by our screening"
+        "--selection", choices=SELECTIONS, help="rank proxies as the seed chose them (default), or by our screening"
     )
     parser.add_argument("--z", type=_names, help="explicit action-inducing proxies, e.g. pafi1,paco21 (with --w)")
     parser.add_argument("--w", type=_names, help="explicit outcome-inducing proxies, e.g. ph1,hema1 (with --z)")
@@ -80,15 +81,15 @@ def make_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--outcome", choices=OUTCOMES, default="t3d30", help="Y (see sb3_dpc.ope.data)")
     parser.add_argument("--estimators", nargs="+", default=list(ESTIMATORS), help=f"subset of {list(ESTIMATORS)}")
-    parser.add_argument("--runs", type=int, default=20, help="bootstrap resamples per estimator and proxy set")
-    parser.add_argument("--seed", type=int, default=0, help="base seed")
-    parser.add_argument("--max-gradient-steps", type=int, default=400, help="gradient steps per fitted network")
-    parser.add_argument("--hidden-sizes", type=int, nargs="+", default=[64, 64], help="hidden widths of every network")
-    parser.add_argument("--ensemble-size", type=int, default=1, help="networks per fitted function")
-    parser.add_argument("--learning-rate", type=float, default=3e-3, help="Adam step size")
-    parser.add_argument("--batch-size", type=int, default=512, help="minibatch rows (kernel losses: >= 512)")
+    parser.add_argument("--runs", type=int_at_least(2), default=20, help="bootstrap resamples per estimator and proxy set")
+    parser.add_argument("--seed", type=int_at_least(0), default=0, help="base seed")
+    parser.add_argument("--max-gradient-steps", type=positive_int, default=400, help="gradient steps per fitted network")
+    parser.add_argument("--hidden-sizes", type=positive_int, nargs="+", default=[64, 64], help="hidden widths of each network")
+    parser.add_argument("--ensemble-size", type=positive_int, default=1, help="networks per fitted function")
+    parser.add_argument("--learning-rate", type=positive_float, default=3e-3, help="Adam step size")
+    parser.add_argument("--batch-size", type=positive_int, default=512, help="minibatch rows (kernel losses: >= 512)")
     parser.add_argument("--device", default="cpu", help="torch device")
-    parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--threads", type=positive_int, help="torch CPU threads (default: torch's)")
     parser.add_argument("--out", type=Path, default=Path("results/rhc"), help="output folder")
     parser.add_argument("--json", type=Path, help="also write the value and ATE rows to this JSON file")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -102,8 +103,11 @@ def resolve_proxy_sets(args: argparse.Namespace, screening: Sequence[Screening])
     if args.z is not None:
         if args.proxies is not None:
             raise ValueError("use either --proxies (sizes) or an explicit --z / --w choice, not both")
+        if args.selection is not None:
+            raise ValueError("--selection ranks proxies for --proxies; an explicit --z / --w choice takes none")
         return {len(args.z) + len(args.w): (args.z, args.w)}
-    z_ranking, w_ranking = (SEED_PROXY_Z, SEED_PROXY_W) if args.selection == "seed" else rank_proxies(screening)
+    selection = args.selection or "seed"
+    z_ranking, w_ranking = (SEED_PROXY_Z, SEED_PROXY_W) if selection == "seed" else rank_proxies(screening)
     sizes = args.proxies if args.proxies is not None else [2, 4, 6, 8]
     return {size: proxy_set(size, z_ranking, w_ranking) for size in sizes}
 
@@ -361,8 +365,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         unknown = sorted(set(args.estimators) - set(ESTIMATORS))
         if unknown:
             raise ValueError(f"unknown estimator(s) {unknown}; allowed: {list(ESTIMATORS)}")
-        if args.runs < 2:
-            raise ValueError(f"--runs must be >= 2, got {args.runs}")
+        for flag, values in (("--estimators", args.estimators), ("--proxies", args.proxies or [])):
+            if len(set(values)) < len(values):
+                raise ValueError(f"{flag} names a value twice ({values}); give each once")
         table = read_rhc_csv(args.data)
         screening = screen_proxies(table)
         proxy_sets = resolve_proxy_sets(args, screening)

@@ -24,7 +24,7 @@ import torch as th
 
 import sb3_dpc  # noqa: F401  (registers the envs)
 from sb3_dpc.algos import ALGOS
-from sb3_dpc.cli import OneLineArgumentParser, available_cores, positive_int
+from sb3_dpc.cli import OneLineArgumentParser, available_cores, int_at_least, positive_int
 from sb3_dpc.hyperparams import PRESETS
 from sb3_dpc.utils import parse_key_values
 from sb3_dpc.zoo.deployment import evaluate_run, load_run
@@ -43,7 +43,7 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--env", default=None, help="task name (Hopper, ..., Linear) or env id (default Hopper)")
     parser.add_argument("--algo", default=None, help=f"one of {', '.join(ALGOS)} (default sac-dpc)")
     parser.add_argument("-n", "--n-timesteps", type=int, default=None, help="overrides the config's n_timesteps")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int_at_least(0), default=0)
     parser.add_argument("-f", "--log-folder", default="logs")
     parser.add_argument("-tb", "--tensorboard-log", default=None, help="tensorboard root: runs in <root>/<env_id>/<ALGO>_<K>")
     parser.add_argument("-i", "--trained-agent", default=None, metavar="RUN_OR_ZIP", help="continue training this run")

@@ -2,6 +2,7 @@
 the machine a wall clock was measured on."""
 
 import json
+import math
 import numbers
 import os
 import platform
@@ -41,6 +42,32 @@ def is_int(value: Any) -> bool:
 def is_number(value: Any) -> bool:
     """A real number (Python's or numpy's), not a bool."""
     return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def check_number(
+    name: str,
+    value: object,
+    low: float,
+    high: float = float("inf"),
+    integer: bool = False,
+    open_low: bool = False,
+    what: str = "",
+) -> None:
+    """
+    Raise a ValueError unless ``value`` is a finite number (an integer if ``integer``; never a bool) in [low, high]
+    ((low, high] if ``open_low``).
+
+    :param what: appended to the message after the allowed range, e.g. " (the bridge needs both proxies)"
+    """
+    kind = numbers.Integral if integer else numbers.Real
+    valid = isinstance(value, kind) and not isinstance(value, bool) and math.isfinite(value)  # type: ignore[arg-type]
+    if valid and (value > low if open_low else value >= low) and value <= high:  # type: ignore[operator]
+        return
+    if high == float("inf"):
+        allowed = f"{'an integer' if integer else 'a finite number'} {'>' if open_low else '>='} {low}"
+    else:
+        allowed = f"{'an integer' if integer else 'a number'} in {'(' if open_low else '['}{low}, {high}]"
+    raise ValueError(f"{name} must be {allowed}{what}, got {value!r}")
 
 
 def parse_key_values(pairs: Sequence[str] | None, flag: str = "--kwargs") -> dict[str, Any]:

@@ -147,12 +147,28 @@ def test_model_error_cli_writes_rows_and_table(tmp_path) -> None:
         (["--mc-samples", "1"], "--mc-samples: must be an integer >= 2, got 1"),
         (["--n-steps", "1000", "-5"], "--n-steps: must be an integer >= 1, got -5"),
         (["--rollouts", "0"], "--rollouts: must be an integer >= 1, got 0"),
+        # refused before any data is collected (the CLI would otherwise run the whole collection first)
+        (["--task", "Linear", "--naive-kwargs", "bogus:1"], "the naive model's kwargs {'bogus': 1}: "),
+        (["--task", "Linear", "--dpc-kwargs", "n_proxy_samples:2.5"], "n_proxy_samples must be an integer >= 1, got 2.5"),
+        (["--task", "Linear", "--env-kwargs", "bogus:1"], "rejected by ConfoundedLinear-v0"),
+        (["--task", "Linear", "--models", "naive", "naive"], "models names a value twice (['naive', 'naive'])"),
+        (["--task", "Linear", "--horizons", "1", "1"], "horizons names a value twice"),
+        (["--task", "Linear", "Linear"], "tasks names a value twice"),
     ],
 )
 def test_model_error_cli_rejects_bad_input(argv: list[str], message: str, capsys) -> None:
     with pytest.raises(SystemExit) as exit_info:
         model_error.main([*argv, "--no-progress"])
     assert exit_info.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_report_from_refuses_files_that_give_a_row_twice(tmp_path, capsys) -> None:
+    row = {"task": "Linear", "confounding": "paper", "model": "naive", "n_steps": 100, "horizon": 1, "seed": 0, "mse": 1.0}
+    for name in ("a.json", "b.json"):
+        (tmp_path / name).write_text(json.dumps([row]))
+    with pytest.raises(SystemExit) as exit_info:
+        model_error.main(["--report-from", str(tmp_path / "a.json"), str(tmp_path / "b.json")])
+    assert exit_info.value.code == 2 and "the files give 1 rows twice" in capsys.readouterr().err
 
 
 def test_variants_are_bridges_with_their_own_kwargs_on_the_same_data() -> None:

@@ -480,6 +480,16 @@ def test_cli_end_to_end(synthetic_csv: Path, tmp_path: Path) -> None:
         (["--z", "pafi1", "--w", "urin1"], "not complete baseline covariates"),
         (["--covariates", "hirano"], "invalid choice: 'hirano'"),
         (["--outcome", "dth30"], "invalid choice: 'dth30'"),
+        (["--z", "pafi1", "--w", "ph1", "--selection", "screening"], "an explicit --z / --w choice takes none"),
+        (["--proxies", "2", "2", "4"], "--proxies names a value twice ([2, 2, 4]); give each once"),
+        (["--estimators", "dpc", "dpc"], "--estimators names a value twice"),
+        (["--threads", "0"], "--threads: must be an integer >= 1, got 0"),
+        (["--ensemble-size", "0"], "--ensemble-size: must be an integer >= 1, got 0"),
+        (["--hidden-sizes", "64", "0"], "--hidden-sizes: must be an integer >= 1, got 0"),
+        (["--batch-size", "-3"], "--batch-size: must be an integer >= 1, got -3"),
+        (["--learning-rate", "-1"], "--learning-rate: must be a finite number > 0, got -1"),
+        (["--runs", "1"], "--runs: must be an integer >= 2, got 1"),
+        (["--seed", "-1"], "--seed: must be an integer >= 0, got -1"),
     ],
 )
 def test_cli_rejects_bad_arguments(

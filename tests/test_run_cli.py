@@ -158,6 +158,15 @@ BAD_INPUT = [
     (["--env-kwargs", "action_confounding:high"], "action_confounding must be a finite number >= 0, got 'high'"),
     (["--env-kwargs", "noise_std:high"], "noise_std must be a finite number >= 0, got 'high'"),
     (["--env", "Hopper", "--env-kwargs", "no_such_kwarg:1"], "allowed: ['task', 'confounding', 'action_confounding'"),
+    (["--env", "Hopper", "--env-kwargs", "task:Ant"], "env kwargs ['task'] are fixed by the env id ConfoundedHopper-v0"),
+    (["--env-kwargs", "structure_seed:1.7"], "structure_seed must be an integer >= 0, got 1.7"),
+    (
+        ["--algo", "sac-mbpo-oracle", "--env-kwargs", "action_confounding:2.0"],
+        "sac-mbpo-oracle trains at action_confounding 0.0 (its unconfounded reference), got action_confounding 2.0",
+    ),
+    (["--seed", "-1"], "--seed: must be an integer >= 0, got -1"),
+    (["-params", "rollout_schedule:[20, 100, 1, 1.5]"], "rollout_schedule must be [e0, e1, k0, k1] of integers"),
+    (["-params", "world_model_kwargs:{learning_rate: 1e-3}"], "learning_rate must be a finite number > 0.0, got '1e-3'"),
     (
         ["--algo", "sac-m2ac", "-params", "world_model_kwargs:{n_elites: 1}"],
         "m2ac rollouts need a world model with n_elites >= 2, got 1",

@@ -1,6 +1,7 @@
 import contextlib
 import copy
 import itertools
+import re
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -708,3 +709,21 @@ def test_a_termination_function_given_to_the_agent_serves_an_env_without_one() -
     # every model step of every round (MBPO stores all of them) went through it, one call per step of 50 rows
     assert set(calls) == {TINY_AGENT["rollout_batch_size"]}
     assert sum(calls) == agent.dynamics_callback.total_rollout_transitions
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"kstep_n_starts": 0}, "kstep_n_starts must be an integer >= 1, got 0"),
+        ({"kstep_mc_samples": 1}, "kstep_mc_samples must be an integer >= 2 (the oracle's mean and its spread), got 1"),
+        ({"learning_starts": -10}, "learning_starts must be an integer >= 0 or None (the agent's), got -10"),
+        ({"model_train_freq": 2.5}, "model_train_freq must be an integer >= 1, got 2.5"),
+        ({"fit_kwargs": {"bogus": 1}}, "unknown fit budget keys ['bogus']; allowed: ['max_epochs', 'max_gradient_steps'"),
+        ({"fit_kwargs": {"max_epochs": 0}}, "max_epochs must be an integer >= 1 or None, got 0"),
+        ({"rollout_schedule": [20, 100, 1, 1.5]}, "rollout_schedule must be [e0, e1, k0, k1] of integers"),
+    ],
+)
+def test_callback_refuses_bad_arguments_when_built(kwargs: dict, message: str) -> None:
+    """Each is refused at construction, not half-way through a run (or silently, as an unknown fit budget key)."""
+    with pytest.raises(ValueError, match=re.escape(message)):
+        DPCDynamicsCallback(NaiveWorldModel(3, 2, **TINY_MODEL), **kwargs)

@@ -147,6 +147,15 @@ def test_sweep_cli_refuses_bad_input_in_one_line(tmp_path, capsys) -> None:
         (["train", "--env", "Linear", "-params", "no_such_key:1"], "no_such_key"),
         (["train", "--env", "Linear", "--vary", "gradient_steps:5"], "--vary expects key:[v1, v2, ...]"),
         (["train", "--env", "Linear", "--seeds", "0", "0"], "seeds must be distinct"),
+        (["train", "--env", "Linear", "--seeds", "-1"], "--seeds: must be an integer >= 0, got -1"),
+        (
+            ["train", "--env", "Linear", "-params", "learning_rate:0.001", "--vary", "learning_rate:[0.0001, 0.0003]"],
+            "['learning_rate'] given in both -params and --vary; give each key in one of them",
+        ),
+        (
+            ["train", "--env", "Linear", "--env-kwargs", "proxy_noise:0.1", "--vary-env-kwargs", "proxy_noise:[0.3, 1.0]"],
+            "['proxy_noise'] given in both --env-kwargs and --vary-env-kwargs",
+        ),
         (["train", "--env", "Linear", "--env-kwargs", "no_such_kwarg:1"], "unknown env kwargs ['no_such_kwarg']"),
         (["train", "--env", "Linear", "--vary-env-kwargs", "noise_std:[0.1, high]"], "noise_std"),
         (["model-error", "--task", "Linear", "--seeds", "0"], "--seeds: must be an integer >= 1, got 0"),
@@ -254,6 +263,13 @@ def test_report_replaces_a_models_rows_from_a_later_sweep(tmp_path) -> None:
     _model_error_sweep(tmp_path / "noisy", "sweep dpc noisy", {"dpc": 0.5}, env_kwargs={"proxy_noise": 1.0})
     with pytest.raises(ValueError, match="with another benchmark"):
         write_report(tmp_path / "all", reps=100, replace_from=[tmp_path / "noisy"])
+
+
+def test_report_checks_every_replacement_sweep_before_it_writes(tmp_path) -> None:
+    _synthetic_sweep(tmp_path / "train", {"sac-dpc": [1.0, 2.0], "sac-mbpo": [0.0, 1.0]})
+    with pytest.raises(ValueError, match="is not a sweep folder"):
+        write_report(tmp_path / "train", out=tmp_path / "out", reps=100, replace_from=[tmp_path / "missing"])
+    assert not (tmp_path / "out").exists()  # no report.md / report.json / figures of a run that stopped
 
 
 def test_bootstraps_are_seeded_and_profiles_are_the_fractions_above_tau() -> None:

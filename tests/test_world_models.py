@@ -1,3 +1,4 @@
+import re
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -304,7 +305,7 @@ def test_bridge_warm_start_regresses_first_then_uses_the_moment_loss(
     assert len(calls) == 2 * held_out_calls + 2
     model.save(tmp_path / "bridge.pt")
     assert WorldModel.load(tmp_path / "bridge.pt").gradient_steps_done == 6
-    with pytest.raises(ValueError, match="warm_start_steps must be >= 0"):
+    with pytest.raises(ValueError, match="warm_start_steps must be an integer >= 0"):
         tiny_model("bridge", warm_start_steps=-1)
 
 
@@ -319,7 +320,7 @@ def test_refit_warm_steps_regress_at_the_start_of_every_fit(tiny_data: Transitio
     assert len(calls) == 2 + 1  # the held-out U-statistic before and after the one epoch, and that step
     model.fit(tiny_data, max_gradient_steps=3)  # one regression step again, then two moment-loss steps
     assert len(calls) == 3 + 2 + 2
-    with pytest.raises(ValueError, match="refit_warm_steps must be >= 0"):
+    with pytest.raises(ValueError, match="refit_warm_steps must be an integer >= 0"):
         tiny_model("bridge", refit_warm_steps=-1)
 
 
@@ -368,7 +369,7 @@ def test_regression_weight_adds_the_squared_error_to_the_moment_loss(tiny_data: 
         expected = plain._holdout_loss(holdout) + weight * (held_out**2).sum(dim=3).mean(dim=(1, 2))
         th.testing.assert_close(anchored._holdout_loss(holdout_anchored), expected)
     assert not th.allclose(combined, moment)
-    with pytest.raises(ValueError, match="regression_weight must be >= 0"):
+    with pytest.raises(ValueError, match="regression_weight must be a finite number >= 0"):
         tiny_model("bridge", regression_weight=-0.1)
 
 
@@ -401,7 +402,7 @@ def test_max_rows_is_the_same_work_whatever_the_minibatch(name: str, tiny_data: 
     model = tiny_model(name, max_epochs=None, patience=10**6, batch_size=64 if name == "naive" else 128)
     assert model.fit(tiny_data, max_rows=1000)["gradient_steps"] == -(-1000 // model.batch_size)
     assert model.fit(tiny_data, max_rows=1000, max_gradient_steps=2)["gradient_steps"] == 2
-    with pytest.raises(ValueError, match="max_rows must be >= 1"):
+    with pytest.raises(ValueError, match="max_rows must be an integer >= 1 or None"):
         model.fit(tiny_data, max_rows=0)
 
 
@@ -598,22 +599,58 @@ def test_make_world_model_and_constructor_errors() -> None:
     assert isinstance(bridge, BridgeWorldModel) and (bridge.proxy_w_dim, bridge.proxy_z_dim) == (4, 1)
     adjusted = make_world_model("adjusted", 3, 2, (4, 1))
     assert isinstance(adjusted, AdjustedWorldModel) and adjusted.proxy_w_dim == 4
-    with pytest.raises(ValueError, match="proxy_w_dim must be >= 1"):
+    with pytest.raises(ValueError, match="proxy_w_dim must be an integer >= 1"):
         make_world_model("adjusted", 3, 2, 0)
-    with pytest.raises(ValueError, match="n_proxy_samples must be >= 1"):
+    with pytest.raises(ValueError, match="n_proxy_samples must be an integer >= 1"):
         AdjustedWorldModel(3, 2, 2, n_proxy_samples=0)
     with pytest.raises(ValueError, match=r"allowed: \['naive', 'dpc', 'bridge', 'adjusted'\]"):
         make_world_model("mbpo", 3, 2, 2)
-    with pytest.raises(ValueError, match=r"n_elites must be in \[1, ensemble_size=3\]"):
+    with pytest.raises(ValueError, match=r"n_elites must be an integer in \[1, 3\] \(at most ensemble_size\), got 4"):
         NaiveWorldModel(3, 2, ensemble_size=3, n_elites=4)
     with pytest.raises(ValueError, match=r"statistic must be one of \('U', 'V'\)"):
         BridgeWorldModel(3, 2, 2, 2, statistic="W")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match=r"allowed: \['knn', 'marginal'\]"):
         BridgeWorldModel(3, 2, 2, 2, proxy_sampler="conditional")
-    with pytest.raises(ValueError, match="proxy_z_dim must be >= 1"):
+    with pytest.raises(ValueError, match="proxy_z_dim must be an integer >= 1"):
         BridgeWorldModel(3, 2, 2, 0)
-    with pytest.raises(ValueError, match=r"holdout_ratio must be in \(0, 1\)"):
+    with pytest.raises(ValueError, match=r"holdout_ratio must be a number in \(0, 1\)"):
         NaiveWorldModel(3, 2, holdout_ratio=0.0)
+
+
+@pytest.mark.parametrize(
+    ("name", "kwargs", "message"),
+    [
+        # sizes that are not integers are refused, not truncated or left to fail in fit / predict
+        ("naive", {"n_elites": 2.5}, "n_elites must be an integer in [1, 7] (at most ensemble_size), got 2.5"),
+        ("naive", {"batch_size": 100.5}, "batch_size must be an integer >= 1, got 100.5"),
+        ("naive", {"patience": 2.5}, "patience must be an integer >= 1, got 2.5"),
+        ("naive", {"max_epochs": 2.5}, "max_epochs must be an integer >= 1 or None, got 2.5"),
+        ("naive", {"hidden_sizes": [64.7]}, "hidden_sizes must be a list of integers >= 1, got [64.7]"),
+        ("naive", {"weight_decays": [1e-4, float("inf")]}, "weight_decays must be a list of finite numbers >= 0"),
+        ("naive", {"learning_rate": "1e-3"}, "learning_rate must be a finite number > 0.0, got '1e-3'"),
+        ("naive", {"improvement_threshold": float("nan")}, "improvement_threshold must be a finite number >= 0.0"),
+        ("naive", {"bootstrap": "no"}, "bootstrap must be True or False, got 'no'"),
+        ("naive", {"seed": -1}, "seed must be an integer >= 0 or None, got -1"),
+        ("bridge", {"n_proxy_samples": 2.5}, "n_proxy_samples must be an integer >= 1, got 2.5"),
+        ("bridge", {"warm_start_steps": 10.5}, "warm_start_steps must be an integer >= 0, got 10.5"),
+        ("bridge", {"bandwidth_multiplier": float("nan")}, "bandwidth_multiplier must be a finite number > 0.0"),
+        ("bridge", {"regression_weight": float("inf")}, "regression_weight must be a finite number >= 0.0, got inf"),
+        ("bridge", {"discrete_action": "yes"}, "discrete_action must be True or False, got 'yes'"),
+        ("bridge", {"batch_size": 1}, "batch_size must be an integer >= 2 for a kernel loss"),
+    ],
+)
+def test_constructor_refuses_values_of_the_wrong_type(name: str, kwargs: dict, message: str) -> None:
+    build = NaiveWorldModel if name == "naive" else BridgeWorldModel
+    proxies = () if name == "naive" else (2, 2)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        build(3, 2, *proxies, **kwargs)
+
+
+@pytest.mark.parametrize("override", [{"max_epochs": 0}, {"max_epochs": -3}, {"max_gradient_steps": 0}])
+def test_fit_refuses_a_cap_that_trains_nothing(override: dict, tiny_data: Transitions) -> None:
+    name = next(iter(override))
+    with pytest.raises(ValueError, match=f"{name} must be an integer >= 1 or None, got {override[name]}"):
+        tiny_model("naive").fit(tiny_data, **override)
 
 
 def test_discrete_action_kernel_is_rbf_times_delta() -> None:

@@ -10,7 +10,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sb3_dpc.utils import is_number
+from sb3_dpc.utils import is_int, is_number
 
 CONFOUNDING_STRUCTURES: tuple[str, ...] = ("paper", "complex", "exclusion_violation", "completeness_violation", "none")
 _HERMITE_NODES, _HERMITE_WEIGHTS = np.polynomial.hermite_e.hermegauss(80)  # E[f(U)], U ~ N(0, 1)
@@ -72,8 +72,10 @@ class ConfoundingProcess:
         if structure not in CONFOUNDING_STRUCTURES:
             raise ValueError(f"confounding must be one of {CONFOUNDING_STRUCTURES}, got {structure!r}")
         confounder_dim = action_dim if confounder_dim is None else confounder_dim
-        if not isinstance(confounder_dim, (int, np.integer)) or confounder_dim < 1:
+        if not is_int(confounder_dim) or confounder_dim < 1:
             raise ValueError(f"confounder_dim must be an integer >= 1, got {confounder_dim!r}")
+        if not is_int(structure_seed) or structure_seed < 0:
+            raise ValueError(f"structure_seed must be an integer >= 0, got {structure_seed!r}")
         for name, value in (
             ("action_confounding", action_confounding),
             ("state_confounding", state_confounding),

@@ -10,8 +10,8 @@ from typing import Any
 
 import yaml
 
-from sb3_dpc.envs.registration import resolve_env_id
 from sb3_dpc.experiments.cells import Cell
+from sb3_dpc.model_error import check_benchmark
 from sb3_dpc.zoo.experiment import resolve_run
 
 
@@ -101,6 +101,14 @@ def train_cells(
         raise ValueError(f"per-algo params for {unknown}, which are not in the grid's algos {list(algos)}")
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be distinct, got {list(seeds)}")
+    fixed_params = set(params).union(*map(set, algo_params.values()))
+    for fixed, flag, varied, vary_flag in (
+        (fixed_params, "-params", vary_params or {}, "--vary"),
+        (set(env_kwargs), "--env-kwargs", vary_env_kwargs or {}, "--vary-env-kwargs"),
+    ):
+        both = sorted(fixed & set(varied))
+        if both:
+            raise ValueError(f"{both} given in both {flag} and {vary_flag}; give each key in one of them")
     cells = []
     for env in envs:
         for algo in algos:
@@ -147,13 +155,13 @@ def model_error_cells(
     :param seeds: the seeds
     :param benchmark: ``run_benchmark``'s other keyword arguments (``n_steps``, ``horizons``, ``models``, ...)
     :param threads: torch threads per cell
-    :raises ValueError: a bad task or seed list
+    :raises ValueError: a bad task, seed list or benchmark argument (:func:`sb3_dpc.model_error.check_benchmark`)
     """
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"seeds must be distinct, got {list(seeds)}")
+    check_benchmark(tasks, confoundings, seeds, **benchmark)
     cells = []
     for task in tasks:
-        resolve_env_id(task)
         for structure in confoundings:
             for seed in seeds:
                 spec = {"tasks": [task], "confoundings": [structure], "seeds": [int(seed)], **benchmark}

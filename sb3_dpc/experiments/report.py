@@ -432,6 +432,29 @@ def write_report(
         raise ValueError(f"--in-run-from must be >= 0 env steps, got {in_run_from}")
     sweep = Path(sweep)
     rows = _check_sweep(sweep)
+    # every replacement sweep is checked before anything is written
+    model_rows = _model_error_rows(rows)
+    replacements, other_failed = [], []
+    specs = _benchmark_specs(sweep) if replace_from else {}
+    for other in map(Path, replace_from or []):
+        other_rows = _check_sweep(other)
+        newer = _model_error_rows(other_rows)
+        if not newer:
+            raise ValueError(f"{other} has no finished model-error rows to replace with")
+        for key, spec in _benchmark_specs(other).items():
+            if specs.get(key) != spec:
+                raise ValueError(
+                    f"{other} measured {'/'.join(key)} with another benchmark than {sweep} (env kwargs, sizes, horizons "
+                    f"or protocol differ; only {', '.join(_REPLACEABLE_SPEC_KEYS)} may): its rows cannot replace these"
+                )
+        model_rows, replaced = replace_model_rows(model_rows, newer)
+        other_failed += [
+            {**row, "cell": f"{row['cell']} (of {other})"}
+            for row in other_rows
+            if row["kind"] == "model_error" and row["status"] != "done"
+        ]
+        keys = ", ".join("/".join(key) for key in replaced)
+        replacements.append(f"Rows of {keys} from the sweep `{read_grid(other)['command']}`")
     out = Path(out) if out is not None else sweep / "report"
     out.mkdir(parents=True, exist_ok=True)
     commands = [read_grid(sweep)["command"], command]
@@ -454,28 +477,6 @@ def write_report(
         atomic_write_json(out / "report.json", payload)
         atomic_write_text(out / "report.md", markdown(summary, left_out, commands, reps, not_run))
         written += [out / "report.json", out / "report.md"]
-    model_rows = _model_error_rows(rows)
-    replacements = []
-    specs = _benchmark_specs(sweep) if replace_from else {}
-    for other in map(Path, replace_from or []):
-        other_rows = _check_sweep(other)
-        newer = _model_error_rows(other_rows)
-        if not newer:
-            raise ValueError(f"{other} has no finished model-error rows to replace with")
-        for key, spec in _benchmark_specs(other).items():
-            if specs.get(key) != spec:
-                raise ValueError(
-                    f"{other} measured {'/'.join(key)} with another benchmark than {sweep} (env kwargs, sizes, horizons "
-                    f"or protocol differ; only {', '.join(_REPLACEABLE_SPEC_KEYS)} may): its rows cannot replace these"
-                )
-        model_rows, replaced = replace_model_rows(model_rows, newer)
-        rows = rows + [
-            {**row, "cell": f"{row['cell']} (of {other})"}
-            for row in other_rows
-            if row["kind"] == "model_error" and row["status"] != "done"
-        ]
-        keys = ", ".join("/".join(key) for key in replaced)
-        replacements.append(f"Rows of {keys} from the sweep `{read_grid(other)['command']}`")
     if model_rows:
         aggregates = aggregate(model_rows)
         n_steps, horizons = sorted({r["n_steps"] for r in model_rows}), sorted({r["horizon"] for r in model_rows})
@@ -484,7 +485,7 @@ def write_report(
             tables += "\n## Every (env steps, horizon) pair\n\n" + markdown_report(aggregates, n_steps, horizons, grid=True)
         failed = [
             f"- {row['cell']}: failed: {row.get('error', '')}"
-            for row in rows
+            for row in rows + other_failed
             if row["kind"] == "model_error" and row["status"] != "done"
         ]
         text = "".join(f"{line}\n\n" for line in [f"Sweep: `{commands[0]}`", *replacements, f"Report: `{command}`"])

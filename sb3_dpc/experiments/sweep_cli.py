@@ -18,7 +18,7 @@ import shlex
 import sys
 
 from sb3_dpc.algos import ALGOS
-from sb3_dpc.cli import OneLineArgumentParser, positive_int
+from sb3_dpc.cli import OneLineArgumentParser, int_at_least, positive_int
 from sb3_dpc.envs.confounding import CONFOUNDING_STRUCTURES
 from sb3_dpc.experiments.cells import Cell
 from sb3_dpc.experiments.grid import checkpoint_flags, model_error_cells, train_cells
@@ -52,7 +52,7 @@ def make_parser() -> argparse.ArgumentParser:
     train = commands.add_parser("train", parents=[options], help="env × algo × seed × variants of python -m sb3_dpc.run")
     train.add_argument("--env", nargs="+", default=["Hopper"], help="task names or env ids")
     train.add_argument("--algo", nargs="+", default=["sac-dpc"], help=f"any of {', '.join(ALGOS)}")
-    train.add_argument("--seeds", nargs="+", type=int, default=[0], help="the seeds (e.g. 0 1 2 3 4)")
+    train.add_argument("--seeds", nargs="+", type=int_at_least(0), default=[0], help="the seeds (e.g. 0 1 2 3 4)")
     train.add_argument("-n", "--n-timesteps", type=int, default=None, help="-n of every run")
     train.add_argument("--eval-freq", type=int, default=None, help="--eval-freq of every run")
     train.add_argument("--eval-episodes", type=int, default=None, help="--eval-episodes of every run")

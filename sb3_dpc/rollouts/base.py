@@ -20,7 +20,6 @@ the w draw the row follows the interventional distribution when W pins down U (M
 the bridge too, without the residual noise).
 """
 
-import numbers
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from typing import Any, NamedTuple
@@ -217,17 +216,6 @@ def uncertainty_metrics(
     for q, value in zip(UNCERTAINTY_QUANTILES, np.percentile(values, UNCERTAINTY_QUANTILES), strict=True):
         metrics[f"uncertainty_q{q}"] = float(value)
     return metrics
-
-
-def check_number(
-    name: str, value: object, low: float, high: float = float("inf"), integer: bool = False, open_low: bool = False
-) -> None:
-    """Raise a ValueError unless ``value`` is a number (an int if ``integer``) in [low, high] ((low, high] if ``open_low``)."""
-    kind = numbers.Integral if integer else numbers.Real
-    valid = isinstance(value, kind) and not isinstance(value, bool)
-    if not (valid and (value > low if open_low else value >= low) and value <= high):  # type: ignore[operator]
-        interval = f"{'(' if open_low else '['}{low}, {high}]"
-        raise ValueError(f"{name} must be {'an int' if integer else 'a number'} in {interval}, got {value!r}")
 
 
 class RowwiseRolloutStrategy(RolloutStrategy):

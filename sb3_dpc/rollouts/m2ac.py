@@ -14,11 +14,11 @@ from sb3_dpc.rollouts.base import (
     VARIANCE_FLOOR,
     RolloutResult,
     RowwiseRolloutStrategy,
-    check_number,
     model_step,
     store_rows,
     uncertainty_metrics,
 )
+from sb3_dpc.utils import check_number
 from sb3_dpc.world_models.base import WorldModel
 
 

@@ -11,6 +11,7 @@ from stable_baselines3.common.policies import BasePolicy
 from sb3_dpc.buffers import RetainedReplayBuffer
 from sb3_dpc.envs.termination import TerminationFn
 from sb3_dpc.rollouts.base import RolloutResult, RolloutStrategy
+from sb3_dpc.utils import is_int
 from sb3_dpc.vec_env import ModelVecEnv
 from sb3_dpc.world_models.base import WorldModel
 
@@ -26,8 +27,9 @@ def rollout_horizon(epoch: int, schedule: Sequence[int]) -> int:
 
 def check_schedule(schedule: Sequence[int]) -> tuple[int, int, int, int]:
     """Validate ``[e0, e1, k0, k1]`` (epochs e0 <= e1, horizons >= 1)."""
-    if len(schedule) != 4:
-        raise ValueError(f"rollout_schedule must be [e0, e1, k0, k1], got {schedule!r}")
+    well_formed = isinstance(schedule, Sequence) and not isinstance(schedule, str) and len(schedule) == 4
+    if not (well_formed and all(is_int(value) for value in schedule)):
+        raise ValueError(f"rollout_schedule must be [e0, e1, k0, k1] of integers, got {schedule!r}")
     e0, e1, k0, k1 = (int(v) for v in schedule)
     if e0 < 0 or e1 < e0 or k0 < 1 or k1 < 1:
         raise ValueError(f"rollout_schedule needs 0 <= e0 <= e1 and horizons k0, k1 >= 1, got {schedule!r}")

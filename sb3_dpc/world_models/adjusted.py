@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import torch as th
 
+from sb3_dpc.utils import check_number
 from sb3_dpc.world_models.base import TensorDict, Transitions
 from sb3_dpc.world_models.layers import Normalizer
 from sb3_dpc.world_models.naive import MBPO_HIDDEN_SIZES, MBPO_WEIGHT_DECAYS, GaussianEnsemble, NaiveWorldModel
@@ -62,10 +63,8 @@ class AdjustedWorldModel(NaiveWorldModel):
         device: th.device | str = "auto",
         seed: int | None = None,
     ) -> None:
-        if proxy_w_dim < 1:
-            raise ValueError(f"proxy_w_dim must be >= 1 (the adjusted model conditions on W), got {proxy_w_dim}")
-        if n_proxy_samples < 1:
-            raise ValueError(f"n_proxy_samples must be >= 1, got {n_proxy_samples}")
+        check_number("proxy_w_dim", proxy_w_dim, 1, integer=True, what=" (the adjusted model conditions on W)")
+        check_number("n_proxy_samples", n_proxy_samples, 1, integer=True)
         self.proxy_w_dim = proxy_w_dim
         self.n_proxy_samples = n_proxy_samples
         self.proxy_sampler = proxy_sampler

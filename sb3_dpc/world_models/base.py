@@ -1,6 +1,7 @@
 """The transition batch type, the world-model interface and the ensemble fitting loop both models share."""
 
 import inspect
+import math
 import os
 import tempfile
 import time
@@ -14,6 +15,7 @@ import torch as th
 from stable_baselines3.common.utils import get_device
 from torch import nn
 
+from sb3_dpc.utils import check_number, is_int, is_number
 from sb3_dpc.world_models.layers import Normalizer
 
 WorldModelT = TypeVar("WorldModelT", bound="WorldModel")
@@ -122,6 +124,20 @@ class Transitions(NamedTuple):
         return joined
 
 
+#: the budget caps of :meth:`WorldModel.fit` (each an integer >= 1, or None: no cap)
+FIT_BUDGET_KEYS = ("max_epochs", "max_gradient_steps", "max_rows")
+
+
+def check_fit_budget(budget: dict[str, Any]) -> None:
+    """Raise a ValueError naming what is allowed unless ``budget`` maps keys of ``FIT_BUDGET_KEYS`` to caps."""
+    unknown = sorted(set(budget) - set(FIT_BUDGET_KEYS))
+    if unknown:
+        raise ValueError(f"unknown fit budget keys {unknown}; allowed: {list(FIT_BUDGET_KEYS)}")
+    for name, cap in budget.items():
+        if cap is not None:
+            check_number(name, cap, 1, integer=True, what=" or None")
+
+
 class WorldModel(ABC):
     """
     A learned model of (s, a) -> (s', r), fitted on :class:`Transitions`, with one interface for the naive
@@ -177,22 +193,24 @@ class WorldModel(ABC):
         seed: int | None,
     ) -> None:
         for name, value in (("obs_dim", obs_dim), ("action_dim", action_dim), ("ensemble_size", ensemble_size)):
-            if value < 1:
-                raise ValueError(f"{name} must be >= 1, got {value}")
-        if not 1 <= n_elites <= ensemble_size:
-            raise ValueError(f"n_elites must be in [1, ensemble_size={ensemble_size}], got {n_elites}")
-        if learning_rate <= 0:
-            raise ValueError(f"learning_rate must be > 0, got {learning_rate}")
-        if not 0.0 < holdout_ratio < 1.0:
-            raise ValueError(f"holdout_ratio must be in (0, 1), got {holdout_ratio}")
+            check_number(name, value, 1, integer=True)
+        check_number("n_elites", n_elites, 1, ensemble_size, integer=True, what=" (at most ensemble_size)")
+        check_number("learning_rate", learning_rate, 0.0, open_low=True)
+        if not (is_number(holdout_ratio) and 0.0 < holdout_ratio < 1.0):
+            raise ValueError(f"holdout_ratio must be a number in (0, 1), got {holdout_ratio!r}")
         for name, value in (("batch_size", batch_size), ("max_holdout", max_holdout), ("patience", patience)):
-            if value < 1:
-                raise ValueError(f"{name} must be >= 1, got {value}")
-        if improvement_threshold < 0:
-            raise ValueError(f"improvement_threshold must be >= 0, got {improvement_threshold}")
-        for name, cap in (("max_epochs", max_epochs), ("max_gradient_steps", max_gradient_steps)):
-            if cap is not None and cap < 1:
-                raise ValueError(f"{name} must be >= 1 or None, got {cap}")
+            check_number(name, value, 1, integer=True)
+        check_number("improvement_threshold", improvement_threshold, 0.0)
+        check_fit_budget({"max_epochs": max_epochs, "max_gradient_steps": max_gradient_steps})
+        if isinstance(hidden_sizes, (str, bytes)) or not all(is_int(size) and size >= 1 for size in hidden_sizes):
+            raise ValueError(f"hidden_sizes must be a list of integers >= 1, got {hidden_sizes!r}")
+        finite = [is_number(decay) and math.isfinite(decay) and decay >= 0 for decay in weight_decays]
+        if isinstance(weight_decays, (str, bytes)) or not all(finite):
+            raise ValueError(f"weight_decays must be a list of finite numbers >= 0, got {weight_decays!r}")
+        if not isinstance(bootstrap, bool):
+            raise ValueError(f"bootstrap must be True or False, got {bootstrap!r}")
+        if seed is not None and not (is_int(seed) and seed >= 0):
+            raise ValueError(f"seed must be an integer >= 0 or None, got {seed!r}")
         self.obs_dim = obs_dim
         self.action_dim = action_dim
         self.ensemble_size = ensemble_size
@@ -329,10 +347,9 @@ class WorldModel(ABC):
         """
         start = time.perf_counter()
         self._check_transitions(data)
+        check_fit_budget({"max_epochs": max_epochs, "max_gradient_steps": max_gradient_steps, "max_rows": max_rows})
         max_epochs = self.max_epochs if max_epochs is None else max_epochs
         max_gradient_steps = self.max_gradient_steps if max_gradient_steps is None else max_gradient_steps
-        if max_rows is not None and max_rows < 1:
-            raise ValueError(f"max_rows must be >= 1 or None, got {max_rows}")
         n = data.n_transitions
         n_holdout = self._n_holdout(n)
         n_train = n - n_holdout

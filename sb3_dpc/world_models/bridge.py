@@ -6,6 +6,7 @@ from typing import Any
 import numpy as np
 import torch as th
 
+from sb3_dpc.utils import check_number
 from sb3_dpc.world_models.base import TensorDict, Transitions, WorldModel
 from sb3_dpc.world_models.kernels import STATISTICS, Statistic, median_bandwidth, mmr_loss, product_rbf_kernel
 from sb3_dpc.world_models.layers import EnsembleMLP, Normalizer
@@ -152,26 +153,21 @@ class BridgeWorldModel(WorldModel):
             seed=seed,
         )
         for name, value in (("proxy_w_dim", proxy_w_dim), ("proxy_z_dim", proxy_z_dim)):
-            if value < 1:
-                raise ValueError(f"{name} must be >= 1 (the bridge needs both proxies), got {value}")
-        if batch_size < 2:
-            raise ValueError(f"batch_size must be >= 2 for a kernel loss (>= 512 recommended), got {batch_size}")
+            check_number(name, value, 1, integer=True, what=" (the bridge needs both proxies)")
+        check_number("batch_size", batch_size, 2, integer=True, what=" for a kernel loss (>= 512 recommended)")
         if statistic not in STATISTICS:
             raise ValueError(f"statistic must be one of {STATISTICS}, got {statistic!r}")
-        if bandwidth_multiplier <= 0:
-            raise ValueError(f"bandwidth_multiplier must be > 0, got {bandwidth_multiplier}")
-        if n_proxy_samples < 1:
-            raise ValueError(f"n_proxy_samples must be >= 1, got {n_proxy_samples}")
-        if warm_start_steps < 0:
-            raise ValueError(f"warm_start_steps must be >= 0, got {warm_start_steps}")
+        check_number("bandwidth_multiplier", bandwidth_multiplier, 0.0, open_low=True)
+        check_number("n_proxy_samples", n_proxy_samples, 1, integer=True)
+        if not isinstance(discrete_action, bool):
+            raise ValueError(f"discrete_action must be True or False, got {discrete_action!r}")
+        check_number("warm_start_steps", warm_start_steps, 0, integer=True)
         if warm_start_loss not in WARM_START_LOSSES:
             raise ValueError(f"warm_start_loss must be one of {WARM_START_LOSSES}, got {warm_start_loss!r}")
         if warm_start_loss == "nll" and warm_start_steps == 0:
             raise ValueError('warm_start_loss="nll" needs warm_start_steps >= 1 (without a warm start it trains nothing)')
-        if refit_warm_steps < 0:
-            raise ValueError(f"refit_warm_steps must be >= 0, got {refit_warm_steps}")
-        if not regression_weight >= 0:
-            raise ValueError(f"regression_weight must be >= 0, got {regression_weight}")
+        check_number("refit_warm_steps", refit_warm_steps, 0, integer=True)
+        check_number("regression_weight", regression_weight, 0.0)
         self.proxy_w_dim = proxy_w_dim
         self.proxy_z_dim = proxy_z_dim
         self.statistic = statistic

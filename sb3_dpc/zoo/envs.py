@@ -41,12 +41,19 @@ def check_env_kwargs(env_id: str, env_kwargs: dict[str, Any]) -> None:
     Build the env once with ``env_kwargs`` and close it; raise a ValueError naming the allowed kwargs if the env
     rejects them (an unknown name, or a value of the wrong type or range), so a run or a sweep stops before it starts.
     """
+    fixed = {key: value for key, value in gym.spec(env_id).kwargs.items() if key in env_kwargs}
+    if fixed:
+        raise ValueError(
+            f"env kwargs {sorted(fixed)} are fixed by the env id {env_id} ({fixed}); choose the env by its id "
+            "(--env <task>) or use ConfoundedMujoco-v0 with task in its env kwargs"
+        )
     try:
         gym.make(env_id, **env_kwargs).close()
     except TypeError as error:
         entry_point = gym.spec(env_id).entry_point
         env_class = gym.envs.registration.load_env_creator(entry_point) if isinstance(entry_point, str) else entry_point
-        names = [name for name in inspect.signature(env_class).parameters if name not in ("self", "kwargs")]
+        fixed_by_id = gym.spec(env_id).kwargs
+        names = [name for name in inspect.signature(env_class).parameters if name not in ("self", "kwargs", *fixed_by_id)]
         unknown = sorted(set(env_kwargs) - set(names))
         what = f"unknown env kwargs {unknown}" if unknown else f"env kwargs {env_kwargs} rejected ({error})"
         raise ValueError(f"{what} for {env_id}; allowed: {names}") from error
@@ -60,10 +67,20 @@ def normalize_kwargs(normalize: bool | dict[str, Any] | None) -> dict[str, Any] 
 
 
 def train_env_kwargs(algo: str, env_kwargs: dict[str, Any]) -> dict[str, Any]:
-    """The training env's kwargs: the config's, with the algo's own kappa (``sac-mbpo-oracle``: 0)."""
+    """
+    The training env's kwargs: the config's, with the algo's own kappa (``sac-mbpo-oracle``: 0).
+
+    :raises ValueError: ``env_kwargs`` sets another ``action_confounding`` than the algo's own
+    """
     kwargs = dict(env_kwargs)
-    if ALGOS[algo].train_action_confounding is not None:
-        kwargs["action_confounding"] = ALGOS[algo].train_action_confounding
+    own = ALGOS[algo].train_action_confounding
+    if own is not None:
+        if kwargs.get("action_confounding", own) != own:
+            raise ValueError(
+                f"{algo} trains at action_confounding {own} (its unconfounded reference), got action_confounding "
+                f"{kwargs['action_confounding']!r} in the env kwargs; leave it out for {algo}"
+            )
+        kwargs["action_confounding"] = own
     return kwargs
 
 
