@@ -52,3 +52,17 @@ def positive_float(text: str) -> float:
 
 
 positive_float.__name__ = "float"  # argparse names the type in "invalid float value: 'x'"
+
+
+def torch_device(text: str) -> str:
+    """argparse type: ``auto`` or a torch device string (``cpu``, ``cuda``, ``cuda:1``, ...)."""
+    if text != "auto":
+        import torch as th
+
+        try:
+            th.device(text)
+        except RuntimeError as error:
+            raise argparse.ArgumentTypeError(
+                f"must be auto or a torch device such as cpu, cuda, cuda:1; got {text!r}"
+            ) from error
+    return text

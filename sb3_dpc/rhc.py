@@ -35,7 +35,7 @@ import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from sb3_dpc.cli import int_at_least, positive_float, positive_int  # noqa: E402
+from sb3_dpc.cli import int_at_least, positive_float, positive_int, torch_device  # noqa: E402
 from sb3_dpc.ope.data import CODINGS, DEFAULT_RHC_PATH, OUTCOMES, Table, encode_rhc, read_rhc_csv, rhc_outcome  # noqa: E402
 from sb3_dpc.ope.estimators import (  # noqa: E402
     ESTIMATORS,
@@ -88,7 +88,7 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--ensemble-size", type=positive_int, default=1, help="networks per fitted function")
     parser.add_argument("--learning-rate", type=positive_float, default=3e-3, help="Adam step size")
     parser.add_argument("--batch-size", type=positive_int, default=512, help="minibatch rows (kernel losses: >= 512)")
-    parser.add_argument("--device", default="cpu", help="torch device")
+    parser.add_argument("--device", type=torch_device, default="cpu", help="torch device")
     parser.add_argument("--threads", type=positive_int, help="torch CPU threads (default: torch's)")
     parser.add_argument("--out", type=Path, default=Path("results/rhc"), help="output folder")
     parser.add_argument("--json", type=Path, help="also write the value and ATE rows to this JSON file")

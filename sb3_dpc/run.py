@@ -24,7 +24,7 @@ import torch as th
 
 import sb3_dpc  # noqa: F401  (registers the envs)
 from sb3_dpc.algos import ALGOS
-from sb3_dpc.cli import OneLineArgumentParser, available_cores, int_at_least, positive_int
+from sb3_dpc.cli import OneLineArgumentParser, available_cores, int_at_least, positive_int, torch_device
 from sb3_dpc.hyperparams import PRESETS
 from sb3_dpc.utils import parse_key_values
 from sb3_dpc.zoo.deployment import evaluate_run, load_run
@@ -59,7 +59,7 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("-params", "--hyperparams", dest="params", nargs="*", default=[], help="overrides as key:value")
     parser.add_argument("-conf", "--conf-file", dest="conf", default=None, help="a YAML file instead of zoo_configs/")
     parser.add_argument("--preset", default="full", choices=PRESETS, help="full scale (MBPO) or cpu (laptop)")
-    parser.add_argument("--device", default="auto")
+    parser.add_argument("--device", type=torch_device, default="auto")
     threads_help = f"torch threads (default: this process's cores, {available_cores()} here)"
     parser.add_argument("--threads", type=positive_int, default=None, help=threads_help)
     parser.add_argument("--verbose", type=int, default=1, choices=[0, 1, 2], help="0 quiet, 1 SB3's log table, 2 debug")

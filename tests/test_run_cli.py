@@ -165,6 +165,7 @@ BAD_INPUT = [
         "sac-mbpo-oracle trains at action_confounding 0.0 (its unconfounded reference), got action_confounding 2.0",
     ),
     (["--seed", "-1"], "--seed: must be an integer >= 0, got -1"),
+    (["--device", "gpu"], "--device: must be auto or a torch device such as cpu, cuda, cuda:1; got 'gpu'"),
     (["-params", "rollout_schedule:[20, 100, 1, 1.5]"], "rollout_schedule must be [e0, e1, k0, k1] of integers"),
     (["-params", "world_model_kwargs:{learning_rate: 1e-3}"], "learning_rate must be a finite number > 0.0, got '1e-3'"),
     (
