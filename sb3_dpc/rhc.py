@@ -429,6 +429,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         plot_boxes(
             errors, neural, sizes, "log-MSE vs factual mean (clinicians)", out / "logmse_boxplot.png", float(np.median(floor))
         )
+    elif (out / "logmse_boxplot.png").exists():  # an earlier run's figure would sit beside a README without its estimators
+        (out / "logmse_boxplot.png").unlink()
+        print(f"removed {out / 'logmse_boxplot.png'} of an earlier run: this run has no neural estimator")
     bootstrap_ates = {key: np.array([_ate(values) for values in result.runs]) for key, result in results.items()}
     plot_boxes(bootstrap_ates, args.estimators, sizes, "bootstrap ATE (days)", out / "ate_boxplot.png", 0.0)
     report = markdown_report(

@@ -460,7 +460,10 @@ def test_cli_end_to_end(synthetic_csv: Path, tmp_path: Path) -> None:
             assert analytic == [None] * 4
     assert len((out / "logmse.csv").read_text().splitlines()) == 1 + 4 * 2 * 2
 
-    # the standard analysis as an explicit choice, the linear anchors, the literature's outcome
+    # the standard analysis as an explicit choice, the linear anchors, the literature's outcome, into a folder that
+    # holds an earlier run's log-MSE figure (which this run, without a neural estimator, removes)
+    (tmp_path / "explicit").mkdir()
+    (tmp_path / "explicit" / "logmse_boxplot.png").write_bytes((out / "logmse_boxplot.png").read_bytes())
     main(
         ["--data", str(synthetic_csv), "--z", "pafi1,paco21", "--w", "ph1,hema1", "--estimators", "ols", "p2sls"]
         + ["--runs", "2", "--outcome", "last_contact_30", "--out", str(tmp_path / "explicit"), *budget, "--no-progress"]
