@@ -150,7 +150,13 @@ def main() -> None:
         write_report([json.loads(Path(path).read_text()) for path in args.report], Path(args.out), sys.argv[1:])
         return
     out = Path(args.out or f"results/perf/profile_{args.label}.json")
-    rows = json.loads(out.read_text())["rows"] if out.exists() else []
+    earlier = json.loads(out.read_text()) if out.exists() else {"rows": []}
+    rows, machine = earlier["rows"], _machine(args.threads)
+    if rows and earlier.get("machine") != machine:
+        parser.error(
+            f"{out} holds rows measured on {earlier.get('machine') or 'an unrecorded machine'}, this is {machine}: "
+            "one file is one machine; give another --out"
+        )
     done = {row["algo"] for row in rows}
     for algo in args.algos:
         if algo in done:
@@ -169,7 +175,7 @@ def main() -> None:
         command = "python benchmarks/profile_loop.py " + shlex.join(sys.argv[1:])
         if os.environ.get("PYTHONPATH"):
             command = f"PYTHONPATH={os.environ['PYTHONPATH']} {command}"
-        _atomic_json(out, {"label": args.label, "command": command, "machine": _machine(args.threads), "rows": rows})
+        _atomic_json(out, {"label": args.label, "command": command, "machine": machine, "rows": rows})
 
 
 def _machine(threads: int) -> dict[str, Any]:

@@ -112,7 +112,7 @@ def check_benchmark(
     for name, values in (("tasks", tasks), ("confoundings", confoundings), ("seeds", seeds), ("n_steps", n_steps),
                          ("horizons", horizons), ("models", models)):  # fmt: skip
         if len(set(values)) < len(values):
-            raise ValueError(f"{name} names a value twice ({list(values)}); give each once (a repeat is not a seed)")
+            raise ValueError(f"{name} names a value twice ({list(values)}); give each once")
     for task in tasks:
         for structure in confoundings:
             try:

@@ -160,10 +160,6 @@ BAD_INPUT = [
     (["--env", "Hopper", "--env-kwargs", "no_such_kwarg:1"], "allowed: ['task', 'confounding', 'action_confounding'"),
     (["--env", "Hopper", "--env-kwargs", "task:Ant"], "env kwargs ['task'] are fixed by the env id ConfoundedHopper-v0"),
     (["--env-kwargs", "structure_seed:1.7"], "structure_seed must be an integer >= 0, got 1.7"),
-    (
-        ["--algo", "sac-mbpo-oracle", "--env-kwargs", "action_confounding:2.0"],
-        "sac-mbpo-oracle trains at action_confounding 0.0 (its unconfounded reference), got action_confounding 2.0",
-    ),
     (["--seed", "-1"], "--seed: must be an integer >= 0, got -1"),
     (["--device", "gpu"], "--device: must be auto or a torch device such as cpu, cuda, cuda:1; got 'gpu'"),
     (["-params", "rollout_schedule:[20, 100, 1, 1.5]"], "rollout_schedule must be [e0, e1, k0, k1] of integers"),

@@ -334,3 +334,15 @@ def test_frame_stack_subproc_envs_and_checkpoints(tmp_path, capsys) -> None:
     assert agent.observation_space.shape == (6,) and config["frame_stack"] == 2  # two stacked 3-dim observations
     assert enjoy.main(["--run", str(folder), "--load-last-checkpoint", "--n-episodes", "1"]) == 0
     assert "rl_model_300_steps.zip (sac)" in capsys.readouterr().out
+
+
+def test_the_oracle_trains_unconfounded_and_says_so_when_given_another_kappa() -> None:
+    from sb3_dpc.zoo.envs import check_env_kwargs, train_env_kwargs
+
+    with pytest.warns(UserWarning, match=r"sac-mbpo-oracle trains at action_confounding 0.0 .* not at the env kwargs' 2.0"):
+        assert train_env_kwargs("sac-mbpo-oracle", {"action_confounding": 2.0}) == {"action_confounding": 0.0}
+    assert train_env_kwargs("sac-dpc", {"action_confounding": 2.0}) == {"action_confounding": 2.0}
+    # a kwarg the env id fixes is refused only where it disagrees with the id
+    check_env_kwargs("ConfoundedHopper-v0", {"task": "Hopper"})
+    with pytest.raises(ValueError, match=r"env kwargs \['task'\] are fixed by the env id ConfoundedHopper-v0"):
+        check_env_kwargs("ConfoundedHopper-v0", {"task": "Ant"})

@@ -207,7 +207,7 @@ class WorldModel(ABC):
         finite = [is_number(decay) and math.isfinite(decay) and decay >= 0 for decay in weight_decays]
         if isinstance(weight_decays, (str, bytes)) or not all(finite):
             raise ValueError(f"weight_decays must be a list of finite numbers >= 0, got {weight_decays!r}")
-        if not isinstance(bootstrap, bool):
+        if not isinstance(bootstrap, (bool, np.bool_)):
             raise ValueError(f"bootstrap must be True or False, got {bootstrap!r}")
         if seed is not None and not (is_int(seed) and seed >= 0):
             raise ValueError(f"seed must be an integer >= 0 or None, got {seed!r}")

@@ -159,7 +159,7 @@ class BridgeWorldModel(WorldModel):
             raise ValueError(f"statistic must be one of {STATISTICS}, got {statistic!r}")
         check_number("bandwidth_multiplier", bandwidth_multiplier, 0.0, open_low=True)
         check_number("n_proxy_samples", n_proxy_samples, 1, integer=True)
-        if not isinstance(discrete_action, bool):
+        if not isinstance(discrete_action, (bool, np.bool_)):
             raise ValueError(f"discrete_action must be True or False, got {discrete_action!r}")
         check_number("warm_start_steps", warm_start_steps, 0, integer=True)
         if warm_start_loss not in WARM_START_LOSSES:

@@ -9,6 +9,7 @@ evaluation, as in the zoo).
 
 import inspect
 import os
+import warnings
 from functools import partial
 from typing import Any
 
@@ -41,7 +42,7 @@ def check_env_kwargs(env_id: str, env_kwargs: dict[str, Any]) -> None:
     Build the env once with ``env_kwargs`` and close it; raise a ValueError naming the allowed kwargs if the env
     rejects them (an unknown name, or a value of the wrong type or range), so a run or a sweep stops before it starts.
     """
-    fixed = {key: value for key, value in gym.spec(env_id).kwargs.items() if key in env_kwargs}
+    fixed = {key: value for key, value in gym.spec(env_id).kwargs.items() if env_kwargs.get(key, value) != value}
     if fixed:
         raise ValueError(
             f"env kwargs {sorted(fixed)} are fixed by the env id {env_id} ({fixed}); choose the env by its id "
@@ -70,15 +71,17 @@ def train_env_kwargs(algo: str, env_kwargs: dict[str, Any]) -> dict[str, Any]:
     """
     The training env's kwargs: the config's, with the algo's own kappa (``sac-mbpo-oracle``: 0).
 
-    :raises ValueError: ``env_kwargs`` sets another ``action_confounding`` than the algo's own
+    Where ``env_kwargs`` sets another ``action_confounding`` (e.g. one shared by every algo of a sweep, whose oracle is
+    the unconfounded reference of the others) a warning says which value the algo's training env uses.
     """
     kwargs = dict(env_kwargs)
     own = ALGOS[algo].train_action_confounding
     if own is not None:
         if kwargs.get("action_confounding", own) != own:
-            raise ValueError(
-                f"{algo} trains at action_confounding {own} (its unconfounded reference), got action_confounding "
-                f"{kwargs['action_confounding']!r} in the env kwargs; leave it out for {algo}"
+            warnings.warn(
+                f"{algo} trains at action_confounding {own} (its unconfounded reference), not at the env kwargs' "
+                f"{kwargs['action_confounding']!r}, which applies to the other algos",
+                stacklevel=2,
             )
         kwargs["action_confounding"] = own
     return kwargs
