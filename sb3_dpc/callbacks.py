@@ -33,6 +33,12 @@ from sb3_dpc.utils import KSTEP_STREAM, ROLLOUT_STREAM, check_number
 from sb3_dpc.world_models.base import WorldModel, check_fit_budget
 
 
+def check_schedule_kwargs(**values: Any) -> None:
+    """Raise a ValueError naming what is allowed unless every schedule size given (``model_train_freq`` …) is >= 1."""
+    for name, value in values.items():
+        check_number(name, value, 1, integer=True)
+
+
 class NormalizedObsPolicy:
     """
     The agent's policy seen from raw observations: ``predict`` normalises them with the training env's
@@ -127,16 +133,15 @@ class DPCDynamicsCallback(BaseCallback):
         reference_world_model: WorldModel | None = None,
     ):
         super().__init__(verbose)
-        for name, value in (
-            ("model_train_freq", model_train_freq),
-            ("rollout_batch_size", rollout_batch_size),
-            ("epoch_length", epoch_length),
-            ("model_retain_epochs", model_retain_epochs),
-            ("kstep_horizon", kstep_horizon),
-            ("kstep_eval_freq", kstep_eval_freq),
-            ("kstep_n_starts", kstep_n_starts),
-        ):
-            check_number(name, value, 1, integer=True)
+        check_schedule_kwargs(
+            model_train_freq=model_train_freq,
+            rollout_batch_size=rollout_batch_size,
+            epoch_length=epoch_length,
+            model_retain_epochs=model_retain_epochs,
+            kstep_horizon=kstep_horizon,
+            kstep_eval_freq=kstep_eval_freq,
+            kstep_n_starts=kstep_n_starts,
+        )
         check_number("kstep_mc_samples", kstep_mc_samples, 2, integer=True, what=" (the oracle's mean and its spread)")
         if learning_starts is not None:
             check_number("learning_starts", learning_starts, 0, integer=True, what=" or None (the agent's)")

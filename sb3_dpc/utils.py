@@ -44,6 +44,13 @@ def is_number(value: Any) -> bool:
     return isinstance(value, numbers.Real) and not isinstance(value, bool)
 
 
+def is_sequence(value: Any) -> bool:
+    """A list, tuple or 1-d array of values (not a string, a scalar or a mapping)."""
+    if isinstance(value, np.ndarray):
+        return value.ndim == 1
+    return isinstance(value, Sequence) and not isinstance(value, (str, bytes))
+
+
 def check_number(
     name: str,
     value: object,

@@ -727,3 +727,19 @@ def test_callback_refuses_bad_arguments_when_built(kwargs: dict, message: str) -
     """Each is refused at construction, not half-way through a run (or silently, as an unknown fit budget key)."""
     with pytest.raises(ValueError, match=re.escape(message)):
         DPCDynamicsCallback(NaiveWorldModel(3, 2, **TINY_MODEL), **kwargs)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"model_train_freq": 0}, "model_train_freq must be an integer >= 1, got 0"),
+        ({"epoch_length": 100.5}, "epoch_length must be an integer >= 1, got 100.5"),
+        ({"kstep_eval_freq": None}, "kstep_eval_freq must be an integer >= 1, got None"),
+        ({"model_fit_kwargs": {"max_epoch": 5}}, "unknown fit budget keys ['max_epoch']; allowed: ['max_epochs'"),
+    ],
+)
+def test_agent_refuses_bad_callback_arguments_when_built(kwargs: dict, message: str) -> None:
+    """SACDPC hands these to the dynamics callback at learn(); built directly it refuses them at once, as the CLI does."""
+    env = make_vec_env(LINEAR_ENV_ID, n_envs=1, seed=0)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        SACDPC("MlpPolicy", env, world_model="naive", seed=0, device="cpu", **{**TINY_AGENT, **kwargs})

@@ -626,6 +626,9 @@ def test_make_world_model_and_constructor_errors() -> None:
         ("naive", {"patience": 2.5}, "patience must be an integer >= 1, got 2.5"),
         ("naive", {"max_epochs": 2.5}, "max_epochs must be an integer >= 1 or None, got 2.5"),
         ("naive", {"hidden_sizes": [64.7]}, "hidden_sizes must be a list of integers >= 1, got [64.7]"),
+        # a scalar where a list belongs (``hidden_sizes: 64`` in a YAML file) is named, not a TypeError from iteration
+        ("naive", {"hidden_sizes": 64}, "hidden_sizes must be a list of integers >= 1, got 64"),
+        ("bridge", {"weight_decays": 1e-4}, "weight_decays must be a list of finite numbers >= 0, got 0.0001"),
         ("naive", {"weight_decays": [1e-4, float("inf")]}, "weight_decays must be a list of finite numbers >= 0"),
         ("naive", {"learning_rate": "1e-3"}, "learning_rate must be a finite number > 0.0, got '1e-3'"),
         ("naive", {"improvement_threshold": float("nan")}, "improvement_threshold must be a finite number >= 0.0"),

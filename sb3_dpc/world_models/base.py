@@ -15,7 +15,7 @@ import torch as th
 from stable_baselines3.common.utils import get_device
 from torch import nn
 
-from sb3_dpc.utils import check_number, is_int, is_number
+from sb3_dpc.utils import check_number, is_int, is_number, is_sequence
 from sb3_dpc.world_models.layers import Normalizer
 
 WorldModelT = TypeVar("WorldModelT", bound="WorldModel")
@@ -202,10 +202,11 @@ class WorldModel(ABC):
             check_number(name, value, 1, integer=True)
         check_number("improvement_threshold", improvement_threshold, 0.0)
         check_fit_budget({"max_epochs": max_epochs, "max_gradient_steps": max_gradient_steps})
-        if isinstance(hidden_sizes, (str, bytes)) or not all(is_int(size) and size >= 1 for size in hidden_sizes):
+        if not is_sequence(hidden_sizes) or not all(is_int(size) and size >= 1 for size in hidden_sizes):
             raise ValueError(f"hidden_sizes must be a list of integers >= 1, got {hidden_sizes!r}")
-        finite = [is_number(decay) and math.isfinite(decay) and decay >= 0 for decay in weight_decays]
-        if isinstance(weight_decays, (str, bytes)) or not all(finite):
+        if not is_sequence(weight_decays) or not all(
+            is_number(decay) and math.isfinite(decay) and decay >= 0 for decay in weight_decays
+        ):
             raise ValueError(f"weight_decays must be a list of finite numbers >= 0, got {weight_decays!r}")
         if not isinstance(bootstrap, (bool, np.bool_)):
             raise ValueError(f"bootstrap must be True or False, got {bootstrap!r}")
