@@ -22,6 +22,26 @@ from sb3_dpc.envs.scales import DEFAULT_STATE_CONFOUNDING, NATURAL_VELOCITY_SPRE
 CONFOUNDED = [s for s in CONFOUNDING_STRUCTURES if s != "none"]
 
 
+#: the checkers' warnings that every MuJoCo task (and the analytic env) raises by design: gymnasium's own observation
+#: spaces are unbounded, and InvertedPendulum's action range is gymnasium's [-3, 3]
+EXPECTED_CHECKER_WARNINGS = (
+    "A Box observation space maximum value is infinity",
+    "A Box observation space minimum value is -infinity",
+    "For Box action spaces, we recommend using a symmetric and normalized space",
+)
+
+
+def check_env_strictly(env: gym.Env) -> None:
+    """Both env checkers with every other warning an error: gymnasium reports an observation outside its space, a wrong
+    dtype or a NaN / inf reward only by a warning."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for message in EXPECTED_CHECKER_WARNINGS:
+            warnings.filterwarnings("ignore", message=f".*{message}")
+        gym_check_env(env.unwrapped, skip_render_check=True)
+        sb3_check_env(env, warn=False)
+
+
 def rollout(env: gym.Env, n_steps: int, seed: int) -> dict[str, np.ndarray]:
     """Uniform random agent actions; returns the stacked per-step arrays."""
     env.action_space.seed(seed)
@@ -55,10 +75,7 @@ def rollout(env: gym.Env, n_steps: int, seed: int) -> dict[str, np.ndarray]:
 @pytest.mark.parametrize("task", TASKS)
 def test_check_env_every_task_and_structure(task: str, structure: str) -> None:
     env = gym.make(env_id_for(task), confounding=structure)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        gym_check_env(env.unwrapped, skip_render_check=True)
-        sb3_check_env(env, warn=False)
+    check_env_strictly(env)
     obs, info = env.reset(seed=0)
     _, _, _, _, step_info = env.step(env.action_space.sample())
     # The confounder never leaves the env: only the documented keys are added to the base task's info.
@@ -70,8 +87,7 @@ def test_check_env_every_task_and_structure(task: str, structure: str) -> None:
 @pytest.mark.parametrize("structure", CONFOUNDING_STRUCTURES)
 def test_check_env_linear(structure: str) -> None:
     env = gym.make(LINEAR_ENV_ID, confounding=structure)
-    gym_check_env(env.unwrapped, skip_render_check=True)
-    sb3_check_env(env, warn=False)
+    check_env_strictly(env)
 
 
 def test_generic_id_matches_per_task_id() -> None:
@@ -375,3 +391,36 @@ def test_demo_sees_the_confounding_and_its_absence(env_id: str, capsys) -> None:
     assert confounded["episodes"] >= 1 and np.isfinite(confounded["mean_return"])
     assert demo.main(["--env", "Linear", "--n-steps", "200"]) == 0
     assert "outcome channel:" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("structure", CONFOUNDED)
+def test_proxies_and_reflex_follow_the_seed_equations(structure: str) -> None:
+    """Z, W (as emitted), the reflex and the executed action recomputed from U and the noise draws by the seed's equations
+    (H.2, eq. 26-28, H.4.2, H.4.3), on a du != da instance so the reflex matrix is not the identity."""
+    process = ConfoundingProcess(structure, action_dim=3, confounder_dim=2, action_confounding=0.7, structure_seed=4)
+    matrix = process.reflex_matrix
+    assert matrix.shape == (3, 2) and np.allclose(np.linalg.norm(matrix, axis=1), 1.0)
+    low, high = -np.ones(3), np.ones(3)
+    action = np.array([0.2, -0.9, 0.5])
+    for seed in range(5):
+        draw, applied = process.confound(action, np.random.default_rng(seed), low, high)
+        replay = np.random.default_rng(seed)  # the same words, in the order the process reads them
+        u = replay.standard_normal(2)
+        z_noise, w_noise = replay.standard_normal(2), replay.standard_normal(2)
+        if structure == "complex":
+            v = u - 0.5
+            psi = v**4 / 40 + np.exp(-2.5 * v**2) + v / 6
+            psi_w = u**4 / 55 + np.exp(-3 * u**2) + u / 5.5
+            z = 1.4 * np.sin(process.omega * psi + process.phi) + 0.9 * np.cos((process.omega + 0.3) * u)
+            z = z + 0.25 * psi**2 + 0.1 * u**3 + 0.08 * z_noise
+            w = 0.55 * psi_w + 0.2 * psi_w**2 + 0.85 * np.sin(1.1 * u) + 0.6 * np.cos(0.9 * psi_w) + 0.07 * w_noise
+        else:
+            z = np.tanh(u) + 0.05 * z_noise
+            w = 0.1 + 0.05 * w_noise if structure == "completeness_violation" else np.tanh(u) + 0.2 * u**2 + 0.05 * w_noise
+        np.testing.assert_allclose(draw.confounder, u)
+        np.testing.assert_allclose(draw.proxy_z, z, rtol=1e-12)
+        expected_applied = np.clip(action + 0.7 * matrix @ (0.5 * z + 0.5 * u), low, high)
+        np.testing.assert_allclose(applied, expected_applied, rtol=1e-12)
+        if structure == "exclusion_violation":  # H.4.2: W carries 0.1 A_t, mapped back to du dims
+            w = w + 0.1 * matrix.T @ expected_applied
+        np.testing.assert_allclose(process.emitted_proxy_w(draw, applied), w, rtol=1e-12)

@@ -140,7 +140,7 @@ def test_model_error_cli_writes_rows_and_table(tmp_path) -> None:
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["--task", "Hoper"], "Hoper"),
+        (["--task", "Hoper"], "unknown env 'Hoper'. Did you mean Hopper"),
         (["--model-kwargs", "no_colon"], "--model-kwargs expects key:value pairs"),
         (["--seeds", "0"], "--seeds: must be an integer >= 1, got 0"),
         (["--threads", "0"], "--threads: must be an integer >= 1, got 0"),

@@ -1,4 +1,5 @@
 import json
+import re
 from types import SimpleNamespace
 
 import numpy as np
@@ -178,7 +179,7 @@ def test_m2ac_keep_rates() -> None:
     assert keep_ratio(0, 1) == 0.5
     assert [keep_ratio(h, 4) for h in range(4)] == [0.4, 0.3, 0.2, 0.1]
     assert keep_count(50, 1, 4) == 15 and keep_count(7, 0, 1) == 3
-    with pytest.raises(ValueError, match="step"):
+    with pytest.raises(ValueError, match=re.escape("step must be in [0, 4), got 4")):
         keep_ratio(4, 4)
 
 

@@ -13,6 +13,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 import sb3_dpc  # noqa: F401
 from sb3_dpc import enjoy, run
 from sb3_dpc.algos import ALGOS, SACDPC
+from sb3_dpc.world_models import WorldModel
 from sb3_dpc.zoo.experiment import resolve_run
 
 TINY = [
@@ -71,16 +72,22 @@ def test_run_each_algo_end_to_end(env: str, algo: str, tmp_path, capsys) -> None
     evaluations = np.load(folder / "evaluations.npz")
     assert list(evaluations["timesteps"]) == [150, 300]
     agent, _ = run.load_run(folder, device="cpu")
-    obs = np.zeros((4, agent.observation_space.shape[0]), dtype=np.float32)
-    reloaded, _ = run.load_run(folder / f"{env_id}.zip", device="cpu")
-    np.testing.assert_array_equal(agent.predict(obs, deterministic=True)[0], reloaded.predict(obs, deterministic=True)[0])
+    assert agent.num_timesteps == 300
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(4, agent.observation_space.shape[0])).astype(np.float32)
     if ALGOS[algo].world_model is not None:
-        assert isinstance(agent, SACDPC) and (folder / "world_model.pt").exists()
-        actions = np.zeros((4, agent.action_space.shape[0]), dtype=np.float32)
-        np.testing.assert_array_equal(
-            agent.world_model.predict(obs, actions)[0], reloaded.world_model.predict(obs, actions)[0]
-        )
-        # the zip holds the world model; the model buffer and the replay buffer stay out of it
+        assert isinstance(agent, SACDPC)
+        actions = rng.uniform(-1, 1, (4, agent.action_space.shape[0])).astype(np.float32)
+        # the zip holds the fitted world model: the loaded agent's predicts what the trained one saved beside it
+        # (world_model.pt is written from the model in memory at the end of training), not a fresh one
+        saved = WorldModel.load(folder / "world_model.pt", device="cpu")
+        fresh = agent._make_world_model(agent.world_model_name, agent.world_model_kwargs)
+        loaded_mean = agent.world_model.predict(obs, actions)[0]
+        np.testing.assert_allclose(loaded_mean, saved.predict(obs, actions)[0], rtol=1e-6, atol=1e-6)
+        # (a tiny fit may keep a member's initial weights, MBPO's snapshot rule; its data statistics always change)
+        fitted, initial = agent.world_model.normalizers.state_dict(), fresh.normalizers.state_dict()
+        assert any(not th.equal(fitted[name], initial[name]) for name in initial)
+        # the model buffer and the replay buffer stay out of the zip
         assert (folder / f"{env_id}.zip").stat().st_size < 1_000_000
     mean, std = run.evaluate_run(folder, n_episodes=1, seed=0, device="cpu")
     assert np.isfinite(mean)

@@ -143,7 +143,7 @@ def test_proxy_buffer_rejects_envs_without_proxies() -> None:
     buffer = ProxyReplayBuffer(100, vec.observation_space, vec.action_space, device="cpu")
     obs = vec.reset()
     next_obs, rewards, dones, infos = vec.step(np.zeros((1, 1)))
-    with pytest.raises(ValueError, match="missing"):
+    with pytest.raises(ValueError, match=r"ProxyReplayBuffer needs .* in every info; missing \['applied_action', 'proxy_w'"):
         buffer.add(obs, next_obs, np.zeros((1, 1)), rewards, dones, infos)
 
 
@@ -307,8 +307,13 @@ def test_a_reference_model_is_fitted_beside_and_scored_on_the_same_truth(tmp_pat
         assert len(own.mse) == len(reference.mse) == 5
         assert (entry["kstep_error_1"], entry["kstep_error_5"]) == (own.mse[0], own.mse[-1])
         assert (entry["reference_kstep_error_1"], entry["reference_kstep_error_5"]) == (reference.mse[0], reference.mse[-1])
-    agent.save(tmp_path / "agent.zip")  # the reference is not saved; a loaded agent builds a fresh one
-    assert isinstance(SACDPC.load(tmp_path / "agent.zip", device="cpu").reference_world_model, NaiveWorldModel)
+    agent.save(tmp_path / "agent.zip")  # the reference is saved with the agent, as the world model is
+    loaded = SACDPC.load(tmp_path / "agent.zip", device="cpu").reference_world_model
+    assert isinstance(loaded, NaiveWorldModel)
+    obs = np.random.default_rng(0).normal(size=(5, 3)).astype(np.float32)
+    actions = np.random.default_rng(1).uniform(-1, 1, (5, 2)).astype(np.float32)
+    for a, b in zip(loaded.predict(obs, actions), agent.reference_world_model.predict(obs, actions), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
     with pytest.raises(ValueError, match="reference_world_model must be one of"):
         SACDPC("MlpPolicy", env, reference_world_model="linear", oracle_env=gym.make(LINEAR_ENV_ID), **TINY_AGENT)
     with pytest.raises(ValueError, match="pass oracle_env too"):

@@ -144,7 +144,7 @@ def test_max_cells_runs_a_share_and_leaves_the_rest_for_a_later_run(tmp_path) ->
 def test_sweep_cli_refuses_bad_input_in_one_line(tmp_path, capsys) -> None:
     for argv, message in (
         (["train", "--algo", "sac-dpcc", "--env", "Linear"], "unknown algo 'sac-dpcc'. Did you mean sac-dpc"),
-        (["train", "--env", "Linear", "-params", "no_such_key:1"], "no_such_key"),
+        (["train", "--env", "Linear", "-params", "no_such_key:1"], "unknown hyperparameter(s) ['no_such_key'] in -params"),
         (["train", "--env", "Linear", "--vary", "gradient_steps:5"], "--vary expects key:[v1, v2, ...]"),
         (["train", "--env", "Linear", "--seeds", "0", "0"], "seeds must be distinct"),
         (["train", "--env", "Linear", "--seeds", "-1"], "--seeds: must be an integer >= 0, got -1"),
@@ -157,7 +157,10 @@ def test_sweep_cli_refuses_bad_input_in_one_line(tmp_path, capsys) -> None:
             "['proxy_noise'] given in both --env-kwargs and --vary-env-kwargs",
         ),
         (["train", "--env", "Linear", "--env-kwargs", "no_such_kwarg:1"], "unknown env kwargs ['no_such_kwarg']"),
-        (["train", "--env", "Linear", "--vary-env-kwargs", "noise_std:[0.1, high]"], "noise_std"),
+        (
+            ["train", "--env", "Linear", "--vary-env-kwargs", "noise_std:[0.1, high]"],
+            "noise_std must be a finite number >= 0, got 'high'",
+        ),
         (["model-error", "--task", "Linear", "--seeds", "0"], "--seeds: must be an integer >= 1, got 0"),
         (["model-error", "--task", "Linear", "--threads", "0"], "--threads: must be an integer >= 1, got 0"),
     ):
