@@ -1,8 +1,9 @@
-# sac-dpc at laptop scale: SAC on the bridge world model's rollouts. 22.9-27.5 minutes per run on a 2-core machine,
+# sac-dpc at laptop scale: SAC on the bridge world model's rollouts. 18-28 minutes per run on a 2-core machine,
 # nothing else running (measured full runs of `python -m sb3_dpc.run --env Hopper --algo sac-dpc --preset cpu`:
-# 22.9 at bbfa878, results/policy/main_job_20k_bbfa878.json; 25.7 at abc62ba on an AMD EPYC Zen 3,
-# main_job_20k_abc62ba.json; 27.5 at c2489b6 on a later session's machine, main_job_20k_rerun.json; 63.5 with a grid cell on the
-# other core, main_job_20k_current.json; which machine ran what: results/perf/machines.md) (20k env steps, 5 SAC
+# 22.9 at bbfa878, results/policy/main_job_20k_bbfa878.json; 25.7 at abc62ba and 18.2 at b24439c on an AMD EPYC Zen 3
+# in two sessions, main_job_20k_abc62ba.json, main_job_20k_b24439c.json; 27.5 at c2489b6 on a later session's
+# machine, main_job_20k_rerun.json; 63.5 with a grid cell on the other core, main_job_20k_current.json; which machine
+# ran what: results/perf/machines.md) (20k env steps, 5 SAC
 # updates per step, 5k-row rollouts, 5-member 3x200 world model refitted on at most 76.8k rows (300 x 256-row
 # minibatches; the bridge: 150 x 512) every 250 steps).
 # The full-scale MBPO settings are in ../sac-dpc.yml.
