@@ -1,0 +1,84 @@
+"""
+The proxy-noise summary table of issue 10 ("DPC below adjusted wherever ``proxy_noise`` >= 0.3") from model-error
+sweep folders: per folder and horizon the raw MSE of each model (mean over seeds), DPC / adjusted as the ratio of the
+seed means with the number of seeds in which dpc is below adjusted, the paired difference dpc - adjusted (mean and
+its standard error over seeds), DPC / naive, and the share of the removable bias removed, (naive - dpc) /
+(naive - oracle). Reads only the rows the sweeps wrote::
+
+    python benchmarks/proxy_noise_table.py results/model_error/proxy_noise_v3/*_0.3 results/model_error/proxy_noise_v3/*_1.0 \
+        --out results/model_error/proxy_noise_v3/table.md
+"""
+
+import argparse
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from sb3_dpc.utils import atomic_write_text
+
+MODELS = ("naive", "adjusted", "dpc", "oracle")
+
+
+def load_folder(folder: Path) -> tuple[dict[str, object], dict[tuple[str, int], dict[int, float]]]:
+    """The folder's environment kwargs and its errors: (model, horizon) -> seed -> raw MSE."""
+    grid = json.loads((folder / "grid.json").read_text())
+    env_kwargs = grid["cells"][0]["spec"]["env_kwargs"]
+    errors: dict[tuple[str, int], dict[int, float]] = defaultdict(dict)
+    paths = sorted((folder / "rows").glob("*.json"))
+    if not paths:
+        raise ValueError(f"{folder} has no rows (rows/*.json): run its sweep first")
+    for path in paths:
+        cell = json.loads(path.read_text())
+        if cell.get("status") != "done":
+            raise ValueError(f"{path} is not a finished cell (status {cell.get('status')!r})")
+        for row in cell["rows"]:
+            errors[(row["model"], row["horizon"])][row["seed"]] = row["mse"]
+    return env_kwargs, errors
+
+
+def table(folders: list[Path]) -> str:
+    lines = [
+        "| task | σ | horizon | seeds | naive | adjusted | dpc | oracle | DPC / adjusted (seeds below) "
+        "| dpc − adjusted ± s.e. | DPC / naive | share |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for folder in folders:
+        env_kwargs, errors = load_folder(folder)
+        task = folder.name.rsplit("_", 1)[0]
+        for horizon in sorted({h for _, h in errors}):
+            per_model = {model: errors[(model, horizon)] for model in MODELS}
+            seeds = sorted(set.intersection(*(set(values) for values in per_model.values())))
+            if any(len(values) != len(seeds) for values in per_model.values()):
+                raise ValueError(f"{folder}: the models were not all measured on the same seeds at horizon {horizon}")
+            mean = {model: float(np.mean([per_model[model][s] for s in seeds])) for model in MODELS}
+            diff = np.array([per_model["dpc"][s] - per_model["adjusted"][s] for s in seeds])
+            below = int((diff < 0).sum())
+            stderr = float(diff.std(ddof=1) / math.sqrt(len(diff))) if len(diff) > 1 else float("nan")
+            gap = mean["naive"] - mean["oracle"]
+            share = (mean["naive"] - mean["dpc"]) / gap if gap != 0 else float("nan")
+            lines.append(
+                f"| {task} | {env_kwargs.get('proxy_noise')} | {horizon} | {len(seeds)} | {mean['naive']:.3f} | "
+                f"{mean['adjusted']:.3f} | {mean['dpc']:.3f} | {mean['oracle']:.3f} | "
+                f"{mean['dpc'] / mean['adjusted']:.2f} ({below}/{len(seeds)}) | {diff.mean():+.3f} ± {stderr:.3f} | "
+                f"{mean['dpc'] / mean['naive']:.2f} | {share:.2f} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("folders", nargs="+", type=Path, help="model-error sweep folders (each with grid.json and rows/)")
+    parser.add_argument("--out", type=Path, default=None, help="markdown file to write (default: print only)")
+    args = parser.parse_args()
+    text = table(args.folders)
+    print(text, end="")
+    if args.out is not None:
+        atomic_write_text(args.out, text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
