@@ -21,7 +21,7 @@ from stable_baselines3.common.save_util import load_from_zip_file, recursive_get
 from stable_baselines3.common.type_aliases import MaybeCallback
 
 from sb3_dpc.buffers import ProxyReplayBuffer
-from sb3_dpc.callbacks import DPCDynamicsCallback, check_schedule_kwargs
+from sb3_dpc.callbacks import DPCDynamicsCallback, check_schedule_sizes
 from sb3_dpc.envs.termination import TerminationFn
 from sb3_dpc.rollouts import RolloutStrategy, check_rollout_strategy, check_schedule, make_rollout_strategy
 from sb3_dpc.sac_step import critic_frozen_in_actor_loss
@@ -103,16 +103,6 @@ class SACDPC(SAC):
         if reference_world_model is not None and oracle_env is None:
             raise ValueError("reference_world_model is evaluated against the oracle: pass oracle_env too")
         check_rollout_strategy(rollout_strategy)
-        # what the dynamics callback would refuse at the first learn(), refused here
-        check_schedule_kwargs(
-            model_train_freq=model_train_freq,
-            rollout_batch_size=rollout_batch_size,
-            epoch_length=epoch_length,
-            model_retain_epochs=model_retain_epochs,
-            kstep_horizon=kstep_horizon,
-            kstep_eval_freq=kstep_eval_freq,
-        )
-        check_fit_budget(model_fit_kwargs or {})
         replay_buffer_kwargs = {**(kwargs.pop("replay_buffer_kwargs", None) or {}), "real_ratio": real_ratio}
         kwargs.pop("replay_buffer_class", None)
         super().__init__(
@@ -149,6 +139,9 @@ class SACDPC(SAC):
         self.dynamics_callback: DPCDynamicsCallback | None = None
         #: the dynamics callback's schedule when the agent was saved (:meth:`DPCDynamicsCallback.schedule_state`)
         self.dynamics_state: dict[str, Any] | None = None
+        # what the dynamics callback would refuse at the first learn(), refused here
+        check_schedule_sizes(self)
+        check_fit_budget(self.model_fit_kwargs)
         if _init_setup_model:
             self._setup_model()
 

@@ -32,11 +32,21 @@ from sb3_dpc.rollouts.mbpo import MBPORollout, check_schedule
 from sb3_dpc.utils import KSTEP_STREAM, ROLLOUT_STREAM, check_number
 from sb3_dpc.world_models.base import WorldModel, check_fit_budget
 
+#: the dynamics loop's schedule sizes, attributes of :class:`DPCDynamicsCallback` and of ``SACDPC`` alike
+SCHEDULE_SIZES = (
+    "model_train_freq",
+    "rollout_batch_size",
+    "epoch_length",
+    "model_retain_epochs",
+    "kstep_horizon",
+    "kstep_eval_freq",
+)
 
-def check_schedule_kwargs(**values: Any) -> None:
-    """Raise a ValueError naming what is allowed unless every schedule size given (``model_train_freq`` …) is >= 1."""
-    for name, value in values.items():
-        check_number(name, value, 1, integer=True)
+
+def check_schedule_sizes(owner: Any, extra: Sequence[str] = ()) -> None:
+    """Raise a ValueError naming what is allowed unless each of ``owner``'s ``SCHEDULE_SIZES`` (and ``extra``) is >= 1."""
+    for name in (*SCHEDULE_SIZES, *extra):
+        check_number(name, getattr(owner, name), 1, integer=True)
 
 
 class NormalizedObsPolicy:
@@ -133,15 +143,6 @@ class DPCDynamicsCallback(BaseCallback):
         reference_world_model: WorldModel | None = None,
     ):
         super().__init__(verbose)
-        check_schedule_kwargs(
-            model_train_freq=model_train_freq,
-            rollout_batch_size=rollout_batch_size,
-            epoch_length=epoch_length,
-            model_retain_epochs=model_retain_epochs,
-            kstep_horizon=kstep_horizon,
-            kstep_eval_freq=kstep_eval_freq,
-            kstep_n_starts=kstep_n_starts,
-        )
         check_number("kstep_mc_samples", kstep_mc_samples, 2, integer=True, what=" (the oracle's mean and its spread)")
         if learning_starts is not None:
             check_number("learning_starts", learning_starts, 0, integer=True, what=" or None (the agent's)")
@@ -164,6 +165,7 @@ class DPCDynamicsCallback(BaseCallback):
         self.kstep_eval_freq = kstep_eval_freq
         self.kstep_n_starts = kstep_n_starts
         self.kstep_mc_samples = kstep_mc_samples
+        check_schedule_sizes(self, extra=("kstep_n_starts",))
         # spawned streams: the first training env, seeded with the agent's seed too, draws from default_rng(seed)
         self.rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(ROLLOUT_STREAM,)))
         # the k-step evaluation draws from its own stream, so measuring the model does not change the training run

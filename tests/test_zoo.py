@@ -24,6 +24,7 @@ from test_run_cli import LINEAR, TINY, TINY_MODEL_BASED, _argv
 import sb3_dpc  # noqa: F401
 from sb3_dpc import enjoy, run
 from sb3_dpc.zoo.deployment import deployment_env
+from sb3_dpc.zoo.envs import check_env_kwargs, train_env_kwargs
 from sb3_dpc.zoo.layout import find_run_folder
 
 ENV = {"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin", "MPLBACKEND": "Agg"}
@@ -337,8 +338,6 @@ def test_frame_stack_subproc_envs_and_checkpoints(tmp_path, capsys) -> None:
 
 
 def test_the_oracle_trains_unconfounded_and_says_so_when_given_another_kappa() -> None:
-    from sb3_dpc.zoo.envs import check_env_kwargs, train_env_kwargs
-
     with pytest.warns(UserWarning, match=r"sac-mbpo-oracle trains at action_confounding 0.0 .* not at the env kwargs' 2.0"):
         assert train_env_kwargs("sac-mbpo-oracle", {"action_confounding": 2.0}) == {"action_confounding": 0.0}
     assert train_env_kwargs("sac-dpc", {"action_confounding": 2.0}) == {"action_confounding": 2.0}
