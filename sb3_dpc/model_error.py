@@ -8,7 +8,8 @@ For each task, structure and seed: collect real data with a uniform random behav
 reflex, fit each model on the first n steps, and compare its open-loop interventional rollout with the env
 oracle from held-out start states. ``naive`` is the MBPO ensemble on the confounded data, ``adjusted`` the same
 learner on (s, a, w) with w integrated over p(w | s) (backdoor adjustment treating W as U), ``dpc`` the bridge
-model, ``oracle`` the MBPO ensemble on data collected with kappa = 0 (the floor). The base tasks' termination is
+model, ``oracle`` the MBPO ensemble on data whose reflex is driven by an independent copy of U (``independent_reflex``: the
+confounded data's action distribution and coverage without the confounding; the floor). The base tasks' termination is
 switched off (``terminate_when_unhealthy=False``) so that every horizon has a truth.
 """
 
@@ -185,7 +186,7 @@ def run_benchmark(
                     )
                     obs_std = held_out.transitions.next_obs.std(axis=0)
                     if "oracle" in models:
-                        plain = make_env(task, structure, episode_length, env_kwargs, action_confounding=0.0)
+                        plain = make_env(task, structure, episode_length, env_kwargs, independent_reflex=True)
                         data["unconfounded"] = collect(plain, max_steps, seed, behaviour)
                     obs_dim, action_dim = env.observation_space.shape[0], env.action_space.shape[0]
                     proxy_dim = data["confounded"].transitions.proxy_w.shape[1]

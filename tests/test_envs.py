@@ -132,6 +132,32 @@ def test_reflex_present_iff_kappa_positive(env_id: str) -> None:
     assert corr > 0.3
 
 
+@pytest.mark.parametrize("env_id", [env_id_for("HalfCheetah"), LINEAR_ENV_ID])
+def test_independent_reflex_keeps_the_action_spread_and_cuts_its_tie_to_the_confounder(env_id: str) -> None:
+    confounded = rollout(gym.make(env_id), 2000, seed=0)
+    independent = rollout(gym.make(env_id, independent_reflex=True), 2000, seed=0)
+    shared, own = (data["applied"] - data["action"] for data in (confounded, independent))
+    # the same reflex term and clipping, so the executed actions spread alike ...
+    np.testing.assert_allclose(own.std(axis=0), shared.std(axis=0), rtol=0.1)
+    # ... but only the step's own reflex moves with its W (a proxy of the U that displaces the state)
+    corr = [np.corrcoef(d[:, 0], data["proxy_w"][:, 0])[0, 1] for d, data in ((shared, confounded), (own, independent))]
+    assert corr[0] > 0.3 and abs(corr[1]) < 0.1
+
+
+def test_independent_reflex_data_regress_to_the_interventional_dynamics() -> None:
+    """ConfoundedLinear-v0: s' = F s + G A + c sum(U) + noise. Least squares of s' on (s, A) recovers G from
+    independent-reflex data; on confounded data the reflex's tie to U biases it."""
+    errors = {}
+    for independent in (False, True):
+        env = gym.make(LINEAR_ENV_ID, independent_reflex=independent)
+        data = rollout(env, 20_000, seed=3)
+        design = np.column_stack([data["obs"], data["applied"], np.ones(len(data["obs"]))])
+        coefficients = np.linalg.lstsq(design, data["next_obs"], rcond=None)[0]
+        control = coefficients[env.unwrapped.state_dim : -1].T
+        errors[independent] = np.abs(control - env.unwrapped.control_matrix).max()
+    assert errors[False] > 0.3 and errors[True] < 0.05
+
+
 def _displacement(env_id: str, kappa: float, n_steps: int, **kwargs: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     env = gym.make(env_id, action_confounding=kappa, reward_confounding=0.0, terminate_when_unhealthy=False, **kwargs)
     data = rollout(env, n_steps, seed=1)
@@ -360,6 +386,7 @@ def test_completeness_violation_w_carries_no_information() -> None:
         ({"state_confounding": -0.1}, "state_confounding must be"),
         ({"reward_confounding": float("nan")}, "reward_confounding must be"),
         ({"confounder_dim": 0}, "confounder_dim must be"),
+        ({"independent_reflex": "yes"}, "independent_reflex must be True or False, got 'yes'"),
         ({"not_a_kwarg": 1}, "unknown keyword argument"),
     ],
 )

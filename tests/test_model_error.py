@@ -189,6 +189,25 @@ def test_variants_are_bridges_with_their_own_kwargs_on_the_same_data() -> None:
         model_error.run_benchmark(["Linear"], ["paper"], [300], [1], [0], ["anchor"])
 
 
+def test_the_oracle_learns_from_independent_reflex_data_of_the_same_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The oracle's data keep kappa (so the executed actions spread as in the confounded data) with the reflex
+    driven by an independent copy of U; the other data sets are the confounded env's."""
+    tiny = {"ensemble_size": 2, "n_elites": 1, "hidden_sizes": [16], "weight_decays": [0, 0], "max_epochs": 2}
+    seen = []
+
+    def recording_collect(env, n_steps, seed, policy=None):  # noqa: ANN001, ANN202 (collect's signature)
+        process = env.unwrapped.confounding
+        seen.append((process.action_confounding, process.proxy_w_noise, process.independent_reflex))
+        return collect(env, n_steps, seed, policy)
+
+    monkeypatch.setattr(model_error, "collect", recording_collect)
+    model_error.run_benchmark(
+        ["Linear"], ["paper"], [100], [1], [0], ["naive", "oracle"], {"action_confounding": 0.8, "proxy_noise": 0.3},
+        {"naive": tiny}, n_starts=5, mc_samples=5, eval_steps=100, progress=False,
+    )  # fmt: skip
+    assert seen == [(0.8, 0.3, False), (0.8, 0.3, False), (0.8, 0.3, True)]  # confounded, held-out, the oracle's
+
+
 def test_a_behaviour_policy_collects_every_data_set(monkeypatch: pytest.MonkeyPatch) -> None:
     tiny = {"ensemble_size": 2, "n_elites": 1, "hidden_sizes": [16], "weight_decays": [0, 0], "max_epochs": 2}
     seen_actions = []

@@ -56,6 +56,13 @@ class ConfoundingProcess:
     :param proxy_noise: std of the N(0, sigma^2) terms of Z and W (>= 0). ``None`` keeps the seed's values: 0.05
         for every structure but ``complex`` (0.08 on Z, 0.07 on W). Larger values weaken the proxies; the
         standard-normal draws behind the noise are the same for every value, so only the noise's scale changes.
+    :param independent_reflex: drive the reflex by an independent copy of (U, Z) instead of the step's own: the
+        executed action keeps its confounded distribution (the same reflex term, the same clipping) but carries no
+        information on the U that displaces the state and shifts the reward, so on such data
+        E[S' | S, A] = E[S' | S, do(A)] with the confounded data's coverage of states and actions. The emitted
+        proxies stay those of the step's U. An unconfounded control for model comparisons (the model-error
+        benchmark's oracle data); kappa = 0 removes the confounding too, but also the reflex's spread of actions,
+        so its data covers fewer of the states the confounded data visits.
     """
 
     def __init__(
@@ -68,6 +75,7 @@ class ConfoundingProcess:
         reward_confounding: float = 0.0,
         structure_seed: int = 0,
         proxy_noise: float | None = None,
+        independent_reflex: bool = False,
     ):
         if structure not in CONFOUNDING_STRUCTURES:
             raise ValueError(f"confounding must be one of {CONFOUNDING_STRUCTURES}, got {structure!r}")
@@ -85,7 +93,10 @@ class ConfoundingProcess:
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         if proxy_noise is not None and (not is_number(proxy_noise) or not np.isfinite(proxy_noise) or proxy_noise < 0):
             raise ValueError(f"proxy_noise must be a finite number >= 0 or None (the seed's values), got {proxy_noise!r}")
+        if not isinstance(independent_reflex, (bool, np.bool_)):
+            raise ValueError(f"independent_reflex must be True or False, got {independent_reflex!r}")
         self.structure = structure
+        self.independent_reflex = bool(independent_reflex)
         self.action_dim = int(action_dim)
         self.confounder_dim = int(confounder_dim)
         self.action_confounding = float(action_confounding)
@@ -158,7 +169,8 @@ class ConfoundingProcess:
         self, action: np.ndarray, rng: np.random.Generator, low: np.ndarray, high: np.ndarray
     ) -> tuple[ConfounderDraw, np.ndarray]:
         """
-        One step's confounder and executed action for the agent's ``action`` (DESIGN.md §2 steps 1-3).
+        One step's confounder and executed action for the agent's ``action`` (DESIGN.md §2 steps 1-3); with
+        ``independent_reflex`` the reflex comes from a second, independent draw.
 
         :raises ValueError: if ``action`` does not have the action space's shape
         """
@@ -166,7 +178,8 @@ class ConfoundingProcess:
         if action.shape != (self.action_dim,):
             raise ValueError(f"action must have shape ({self.action_dim},), got {action.shape}")
         draw = self.draw(rng)
-        return draw, self.applied_action(action, draw, low, high)
+        reflex_draw = self.draw(rng) if self.independent_reflex else draw
+        return draw, self.applied_action(action, reflex_draw, low, high)
 
     def step_info(self, draw: ConfounderDraw, applied_action: np.ndarray, sim_state: np.ndarray) -> dict[str, np.ndarray]:
         """The info keys every confounded env emits: the proxies, the executed action and the simulator state."""

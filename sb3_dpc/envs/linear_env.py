@@ -36,6 +36,7 @@ class ConfoundedLinearEnv(gym.Env):
     :param spectral_radius: of F, in (0, 1) so the system is stable
     :param structure_seed: seeds F, G and the confounding constants
     :param proxy_noise: std of the noise terms of Z and W (None: the seed's values), as for ``ConfoundedMujoco-v0``
+    :param independent_reflex: the reflex driven by an independent copy of (U, Z), as for ``ConfoundedMujoco-v0``
     """
 
     metadata = {"render_modes": []}
@@ -53,6 +54,7 @@ class ConfoundedLinearEnv(gym.Env):
         spectral_radius: float = 0.9,
         structure_seed: int = 0,
         proxy_noise: float | None = None,
+        independent_reflex: bool = False,
     ):
         for name, dim in (("state_dim", state_dim), ("action_dim", action_dim)):
             if not is_int(dim) or dim < 1:
@@ -72,6 +74,7 @@ class ConfoundedLinearEnv(gym.Env):
             reward_confounding=reward_confounding,
             structure_seed=structure_seed,
             proxy_noise=proxy_noise,
+            independent_reflex=independent_reflex,
         )
         constants = np.random.default_rng([structure_seed, 1])
         f = constants.standard_normal((state_dim, state_dim))

@@ -83,6 +83,9 @@ class ConfoundedMujocoEnv(gym.Env):
     :param confounder_dim: du >= 1 (default: action dim)
     :param structure_seed: seeds the per-instance constants (complex Omega and phi, du != da reflex matrix)
     :param proxy_noise: std of the noise terms of Z and W (>= 0; None: the seed's 0.05, complex 0.08 / 0.07)
+    :param independent_reflex: drive the reflex by an independent copy of (U, Z): the executed action keeps its
+        confounded distribution but says nothing about the U that displaces the state (an unconfounded control with
+        the confounded data's coverage; :class:`~sb3_dpc.envs.confounding.ConfoundingProcess`)
     :param render_mode: passed to the base task
     :param base_kwargs: passed to the base task (e.g. ``terminate_when_unhealthy=False``)
     """
@@ -100,6 +103,7 @@ class ConfoundedMujocoEnv(gym.Env):
         confounder_dim: int | None = None,
         structure_seed: int = 0,
         proxy_noise: float | None = None,
+        independent_reflex: bool = False,
         render_mode: str | None = None,
         **base_kwargs: Any,
     ):
@@ -124,6 +128,7 @@ class ConfoundedMujocoEnv(gym.Env):
             reward_confounding=reward_confounding,
             structure_seed=structure_seed,
             proxy_noise=proxy_noise,
+            independent_reflex=independent_reflex,
         )
         excluded = self.base._exclude_current_positions_from_observation if self.task in _EXCLUDED_POSITIONS else False
         self._observed_qpos_start = _EXCLUDED_POSITIONS[self.task] if excluded else 0
