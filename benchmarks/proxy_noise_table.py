@@ -7,6 +7,10 @@ its standard error over seeds), DPC / naive, and the share of the removable bias
 
     python benchmarks/proxy_noise_table.py results/model_error/proxy_noise_v3/*_0.3 results/model_error/proxy_noise_v3/*_1.0 \
         --out results/model_error/proxy_noise_v3/table.md
+
+``--oracle`` takes the oracle's rows from other sweep folders, one per folder and in the same order (an oracle-only
+sweep of the same cells, e.g. after the oracle's data changed): their environment kwargs must match, and the
+folders' own oracle rows, if any, are not used.
 """
 
 import argparse
@@ -39,17 +43,35 @@ def load_folder(folder: Path) -> tuple[dict[str, object], dict[tuple[str, int], 
     return env_kwargs, errors
 
 
-def table(folders: list[Path]) -> str:
+def with_oracle_from(folder: Path, oracle_folder: Path) -> tuple[dict[str, object], dict[tuple[str, int], dict[int, float]]]:
+    """``folder``'s errors with the oracle's taken from ``oracle_folder`` (same environment kwargs required)."""
+    env_kwargs, errors = load_folder(folder)
+    oracle_kwargs, oracle_errors = load_folder(oracle_folder)
+    if oracle_kwargs != env_kwargs:
+        raise ValueError(f"{oracle_folder} was run with env kwargs {oracle_kwargs}, {folder} with {env_kwargs}: not the same cells")
+    oracle = {key: values for key, values in oracle_errors.items() if key[0] == "oracle"}
+    if not oracle:
+        raise ValueError(f"{oracle_folder} has no oracle rows")
+    errors = {key: values for key, values in errors.items() if key[0] != "oracle"}
+    return env_kwargs, {**errors, **oracle}
+
+
+def table(folders: list[Path], oracle_folders: list[Path] | None = None) -> str:
+    if oracle_folders is not None and len(oracle_folders) != len(folders):
+        raise ValueError(f"--oracle needs one folder per folder ({len(folders)}), got {len(oracle_folders)}")
     lines = [
         "| task | σ | horizon | seeds | naive | adjusted | dpc | oracle | DPC / adjusted (seeds below) "
         "| dpc − adjusted ± s.e. | DPC / naive | share |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for folder in folders:
-        env_kwargs, errors = load_folder(folder)
+    for index, folder in enumerate(folders):
+        if oracle_folders is None:
+            env_kwargs, errors = load_folder(folder)
+        else:
+            env_kwargs, errors = with_oracle_from(folder, oracle_folders[index])
         task = folder.name.rsplit("_", 1)[0]
         for horizon in sorted({h for _, h in errors}):
-            per_model = {model: errors[(model, horizon)] for model in MODELS}
+            per_model = {model: errors.get((model, horizon), {}) for model in MODELS}
             seeds = sorted(set.intersection(*(set(values) for values in per_model.values())))
             if any(len(values) != len(seeds) for values in per_model.values()):
                 raise ValueError(f"{folder}: the models were not all measured on the same seeds at horizon {horizon}")
@@ -71,9 +93,12 @@ def table(folders: list[Path]) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("folders", nargs="+", type=Path, help="model-error sweep folders (each with grid.json and rows/)")
+    parser.add_argument(
+        "--oracle", nargs="+", type=Path, default=None, help="take the oracle's rows from these folders, one per folder, same order"
+    )
     parser.add_argument("--out", type=Path, default=None, help="markdown file to write (default: print only)")
     args = parser.parse_args()
-    text = table(args.folders)
+    text = table(args.folders, args.oracle)
     print(text, end="")
     if args.out is not None:
         atomic_write_text(args.out, text)

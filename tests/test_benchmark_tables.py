@@ -1,0 +1,55 @@
+"""The summary-table scripts under benchmarks/ read sweep rows as the sweep writes them."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load_script(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _sweep_folder(path: Path, env_kwargs: dict, errors: dict[str, list[float]]) -> Path:
+    """A model-error sweep folder with one done cell per seed; errors: model -> MSE per seed (horizon 1)."""
+    (path / "rows").mkdir(parents=True)
+    (path / "grid.json").write_text(json.dumps({"cells": [{"spec": {"env_kwargs": env_kwargs}}]}))
+    n_seeds = len(next(iter(errors.values())))
+    for seed in range(n_seeds):
+        rows = [{"model": model, "horizon": 1, "seed": seed, "mse": values[seed]} for model, values in errors.items()]
+        (path / "rows" / f"Hopper-paper-seed{seed}.json").write_text(json.dumps({"status": "done", "rows": rows}))
+    return path
+
+
+def test_proxy_noise_table_takes_the_oracle_from_the_oracle_folder(tmp_path: Path) -> None:
+    script = _load_script("proxy_noise_table")
+    kwargs = {"proxy_noise": 0.3}
+    main = _sweep_folder(
+        tmp_path / "main" / "Hopper_0.3",
+        kwargs,
+        {"naive": [2.0, 2.0], "adjusted": [1.5, 1.5], "dpc": [1.0, 1.4], "oracle": [9.0, 9.0]},
+    )
+    oracle = _sweep_folder(tmp_path / "oracle" / "Hopper_0.3", kwargs, {"oracle": [0.5, 0.5]})
+    own = script.table([main]).splitlines()[-1].split(" | ")
+    replaced = script.table([main], [oracle]).splitlines()[-1].split(" | ")
+    # columns: task, σ, horizon, seeds, naive, adjusted, dpc, oracle, DPC/adjusted, diff, DPC/naive, share
+    assert own[7] == "9.000" and replaced[7] == "0.500"
+    assert replaced[4:7] == own[4:7] == ["2.000", "1.500", "1.200"]
+    assert replaced[-1] == "0.53 |"  # (2.0 - 1.2) / (2.0 - 0.5)
+    assert replaced[8] == "0.80 (2/2)"
+
+
+def test_proxy_noise_table_refuses_an_oracle_folder_of_other_cells(tmp_path: Path) -> None:
+    script = _load_script("proxy_noise_table")
+    main = _sweep_folder(tmp_path / "a" / "Hopper_0.3", {"proxy_noise": 0.3}, {m: [1.0] for m in script.MODELS})
+    other = _sweep_folder(tmp_path / "b" / "Hopper_1.0", {"proxy_noise": 1.0}, {"oracle": [0.5]})
+    with pytest.raises(ValueError, match="not the same cells"):
+        script.table([main], [other])
+    with pytest.raises(ValueError, match="one folder per folder"):
+        script.table([main, main], [other])
