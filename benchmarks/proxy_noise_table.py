@@ -48,7 +48,9 @@ def with_oracle_from(folder: Path, oracle_folder: Path) -> tuple[dict[str, objec
     env_kwargs, errors = load_folder(folder)
     oracle_kwargs, oracle_errors = load_folder(oracle_folder)
     if oracle_kwargs != env_kwargs:
-        raise ValueError(f"{oracle_folder} was run with env kwargs {oracle_kwargs}, {folder} with {env_kwargs}: not the same cells")
+        raise ValueError(
+            f"{oracle_folder} was run with env kwargs {oracle_kwargs}, {folder} with {env_kwargs}: not the same cells"
+        )
     oracle = {key: values for key, values in oracle_errors.items() if key[0] == "oracle"}
     if not oracle:
         raise ValueError(f"{oracle_folder} has no oracle rows")
@@ -94,7 +96,11 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("folders", nargs="+", type=Path, help="model-error sweep folders (each with grid.json and rows/)")
     parser.add_argument(
-        "--oracle", nargs="+", type=Path, default=None, help="take the oracle's rows from these folders, one per folder, same order"
+        "--oracle",
+        nargs="+",
+        type=Path,
+        default=None,
+        help="take the oracle's rows from these folders, one per folder, same order",
     )
     parser.add_argument("--out", type=Path, default=None, help="markdown file to write (default: print only)")
     args = parser.parse_args()
