@@ -9,53 +9,41 @@ its standard error over seeds), DPC / naive, and the share of the removable bias
         --out results/model_error/proxy_noise_v3/table.md
 
 ``--oracle`` takes the oracle's rows from other sweep folders, one per folder and in the same order (an oracle-only
-sweep of the same cells, e.g. after the oracle's data changed): their environment kwargs must match, and the
-folders' own oracle rows, if any, are not used.
+sweep of the same cells, e.g. after the oracle's data changed), as ``python -m sb3_dpc.report --replace-from`` does:
+the benchmark must be the same, and the folders' own oracle rows, if any, are not used.
 """
 
 import argparse
-import json
 import math
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
+from sb3_dpc.experiments.report import check_sweep_rows, model_error_rows
+from sb3_dpc.experiments.sweep import read_grid
 from sb3_dpc.utils import atomic_write_text
 
 MODELS = ("naive", "adjusted", "dpc", "oracle")
 
 
-def load_folder(folder: Path) -> tuple[dict[str, object], dict[tuple[str, int], dict[int, float]]]:
-    """The folder's environment kwargs and its errors: (model, horizon) -> seed -> raw MSE."""
-    grid = json.loads((folder / "grid.json").read_text())
-    env_kwargs = grid["cells"][0]["spec"]["env_kwargs"]
+def load_folder(
+    folder: Path, oracle_folder: Path | None = None
+) -> tuple[dict[str, object], dict[tuple[str, int], dict[int, float]]]:
+    """
+    The folder's environment kwargs and its errors: (model, horizon) -> seed -> raw MSE; with ``oracle_folder`` the
+    oracle's rows come from there (the report's ``--replace-from``: the same benchmark required).
+    """
+    rows = check_sweep_rows(folder)
+    for row in rows:
+        if row.get("status") != "done":
+            raise ValueError(f"{folder}: cell {row['cell']} is not finished (status {row.get('status')!r})")
+    env_kwargs = read_grid(folder)["cells"][0]["spec"]["env_kwargs"]
+    model_rows, _, _ = model_error_rows(folder, rows, [oracle_folder] if oracle_folder is not None else [])
     errors: dict[tuple[str, int], dict[int, float]] = defaultdict(dict)
-    paths = sorted((folder / "rows").glob("*.json"))
-    if not paths:
-        raise ValueError(f"{folder} has no rows (rows/*.json): run its sweep first")
-    for path in paths:
-        cell = json.loads(path.read_text())
-        if cell.get("status") != "done":
-            raise ValueError(f"{path} is not a finished cell (status {cell.get('status')!r})")
-        for row in cell["rows"]:
-            errors[(row["model"], row["horizon"])][row["seed"]] = row["mse"]
+    for row in model_rows:
+        errors[(row["model"], row["horizon"])][row["seed"]] = row["mse"]
     return env_kwargs, errors
-
-
-def with_oracle_from(folder: Path, oracle_folder: Path) -> tuple[dict[str, object], dict[tuple[str, int], dict[int, float]]]:
-    """``folder``'s errors with the oracle's taken from ``oracle_folder`` (same environment kwargs required)."""
-    env_kwargs, errors = load_folder(folder)
-    oracle_kwargs, oracle_errors = load_folder(oracle_folder)
-    if oracle_kwargs != env_kwargs:
-        raise ValueError(
-            f"{oracle_folder} was run with env kwargs {oracle_kwargs}, {folder} with {env_kwargs}: not the same cells"
-        )
-    oracle = {key: values for key, values in oracle_errors.items() if key[0] == "oracle"}
-    if not oracle:
-        raise ValueError(f"{oracle_folder} has no oracle rows")
-    errors = {key: values for key, values in errors.items() if key[0] != "oracle"}
-    return env_kwargs, {**errors, **oracle}
 
 
 def table(folders: list[Path], oracle_folders: list[Path] | None = None) -> str:
@@ -67,10 +55,7 @@ def table(folders: list[Path], oracle_folders: list[Path] | None = None) -> str:
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for index, folder in enumerate(folders):
-        if oracle_folders is None:
-            env_kwargs, errors = load_folder(folder)
-        else:
-            env_kwargs, errors = with_oracle_from(folder, oracle_folders[index])
+        env_kwargs, errors = load_folder(folder, None if oracle_folders is None else oracle_folders[index])
         task = folder.name.rsplit("_", 1)[0]
         for horizon in sorted({h for _, h in errors}):
             per_model = {model: errors.get((model, horizon), {}) for model in MODELS}

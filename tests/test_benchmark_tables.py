@@ -17,13 +17,24 @@ def _load_script(name: str):
 
 
 def _sweep_folder(path: Path, env_kwargs: dict, errors: dict[str, list[float]]) -> Path:
-    """A model-error sweep folder with one done cell per seed; errors: model -> MSE per seed (horizon 1)."""
+    """A model-error sweep folder with one done cell per seed; errors: model -> MSE per seed (10k rows, horizon 1)."""
     (path / "rows").mkdir(parents=True)
-    (path / "grid.json").write_text(json.dumps({"cells": [{"spec": {"env_kwargs": env_kwargs}}]}))
     n_seeds = len(next(iter(errors.values())))
-    for seed in range(n_seeds):
-        rows = [{"model": model, "horizon": 1, "seed": seed, "mse": values[seed]} for model, values in errors.items()]
-        (path / "rows" / f"Hopper-paper-seed{seed}.json").write_text(json.dumps({"status": "done", "rows": rows}))
+    labels = {"task": "Hopper", "confounding": "paper"}
+    cells = [
+        {"cell_id": f"Hopper-paper-seed{seed}", "kind": "model_error", "labels": {**labels, "seed": seed}, "spec": {
+            "env_kwargs": env_kwargs, "n_steps": [10_000], "horizons": [1], "models": list(errors), "seeds": [seed]
+        }}
+        for seed in range(n_seeds)
+    ]  # fmt: skip
+    (path / "grid.json").write_text(json.dumps({"command": f"sweep {path.name}", "cells": cells}))
+    for seed, cell in enumerate(cells):
+        rows = [
+            {**labels, "model": model, "n_steps": 10_000, "horizon": 1, "seed": seed, "mse": values[seed]}
+            for model, values in errors.items()
+        ]
+        row = {"cell": cell["cell_id"], "kind": "model_error", "status": "done", "rows": rows}
+        (path / "rows" / f"{cell['cell_id']}.json").write_text(json.dumps(row))
     return path
 
 

@@ -16,6 +16,7 @@ cells without a row yet),
 import argparse
 import shlex
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -347,11 +348,13 @@ def plot_performance_profiles(groups: list[Group], reps: int, seed: int = 0) -> 
     return fig
 
 
-def _model_error_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def finished_model_error_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The per-(model, size, horizon, seed) rows of a sweep's finished model-error cells."""
     return [cell_row for row in rows if row["kind"] == "model_error" and row["status"] == "done" for cell_row in row["rows"]]
 
 
-def _check_sweep(sweep: Path) -> list[dict[str, Any]]:
+def check_sweep_rows(sweep: Path) -> list[dict[str, Any]]:
+    """The sweep's cell rows; a ValueError unless ``sweep`` is a sweep folder with rows."""
     if not (sweep / GRID_FILE).exists():
         raise ValueError(f"{sweep} is not a sweep folder (it needs {GRID_FILE}; python -m sb3_dpc.sweep writes one)")
     rows = read_rows(sweep)
@@ -402,6 +405,43 @@ def replace_model_rows(
     return keep + list(newer), replaced
 
 
+def model_error_rows(
+    sweep: Path, rows: list[dict[str, Any]], replace_from: Sequence[str | Path] = ()
+) -> tuple[list[dict[str, Any]], list[str], list[dict[str, Any]]]:
+    """
+    The finished model-error rows of ``sweep`` (whose rows, :func:`check_sweep_rows`, are ``rows``), with the rows of
+    every sweep in ``replace_from`` replacing those of the same (task, confounding, model), in order; returns the rows,
+    one line per replacement naming its sweep's command, and the replacement sweeps' unfinished cells.
+
+    :raises ValueError: a replacement sweep has no finished model-error rows, measured with another benchmark (only
+        ``_REPLACEABLE_SPEC_KEYS`` may differ), or covers other (size, horizon, seed) cells
+    """
+    model_rows = finished_model_error_rows(rows)
+    replacements, other_failed = [], []
+    specs = _benchmark_specs(sweep) if replace_from else {}
+    for other in map(Path, replace_from):
+        other_rows = check_sweep_rows(other)
+        newer = finished_model_error_rows(other_rows)
+        if not newer:
+            raise ValueError(f"{other} has no finished model-error rows to replace with")
+        for key, spec in _benchmark_specs(other).items():
+            if specs.get(key) != spec:
+                raise ValueError(
+                    f"{other} measured {'/'.join(key)} with another benchmark than {sweep} (env kwargs, sizes, horizons "
+                    f"or protocol differ; only {', '.join(_REPLACEABLE_SPEC_KEYS)} may): not the same cells, its rows "
+                    "cannot replace these"
+                )
+        model_rows, replaced = replace_model_rows(model_rows, newer)
+        other_failed += [
+            {**row, "cell": f"{row['cell']} (of {other})"}
+            for row in other_rows
+            if row["kind"] == "model_error" and row["status"] != "done"
+        ]
+        keys = ", ".join("/".join(key) for key in replaced)
+        replacements.append(f"Rows of {keys} from the sweep `{read_grid(other)['command']}`")
+    return model_rows, replacements, other_failed
+
+
 def write_report(
     sweep: str | Path,
     out: str | Path | None = None,
@@ -431,30 +471,9 @@ def write_report(
     if in_run_from < 0:
         raise ValueError(f"--in-run-from must be >= 0 env steps, got {in_run_from}")
     sweep = Path(sweep)
-    rows = _check_sweep(sweep)
+    rows = check_sweep_rows(sweep)
     # every replacement sweep is checked before anything is written
-    model_rows = _model_error_rows(rows)
-    replacements, other_failed = [], []
-    specs = _benchmark_specs(sweep) if replace_from else {}
-    for other in map(Path, replace_from or []):
-        other_rows = _check_sweep(other)
-        newer = _model_error_rows(other_rows)
-        if not newer:
-            raise ValueError(f"{other} has no finished model-error rows to replace with")
-        for key, spec in _benchmark_specs(other).items():
-            if specs.get(key) != spec:
-                raise ValueError(
-                    f"{other} measured {'/'.join(key)} with another benchmark than {sweep} (env kwargs, sizes, horizons "
-                    f"or protocol differ; only {', '.join(_REPLACEABLE_SPEC_KEYS)} may): its rows cannot replace these"
-                )
-        model_rows, replaced = replace_model_rows(model_rows, newer)
-        other_failed += [
-            {**row, "cell": f"{row['cell']} (of {other})"}
-            for row in other_rows
-            if row["kind"] == "model_error" and row["status"] != "done"
-        ]
-        keys = ", ".join("/".join(key) for key in replaced)
-        replacements.append(f"Rows of {keys} from the sweep `{read_grid(other)['command']}`")
+    model_rows, replacements, other_failed = model_error_rows(sweep, rows, replace_from or [])
     out = Path(out) if out is not None else sweep / "report"
     out.mkdir(parents=True, exist_ok=True)
     commands = [read_grid(sweep)["command"], command]
