@@ -8,9 +8,11 @@ its standard error over seeds), DPC / naive, and the share of the removable bias
     python benchmarks/proxy_noise_table.py results/model_error/proxy_noise_v3/*_0.3 results/model_error/proxy_noise_v3/*_1.0 \
         --out results/model_error/proxy_noise_v3/table.md
 
-``--oracle`` takes the oracle's rows from other sweep folders, one per folder and in the same order (an oracle-only
-sweep of the same cells, e.g. after the oracle's data changed), as ``python -m sb3_dpc.report --replace-from`` does:
-the benchmark must be the same, and the folders' own oracle rows, if any, are not used.
+``--replace-from`` (alias ``--oracle``) takes the rows of the models other sweep folders measured from there, one
+folder per folder and in the same order (e.g. an oracle-only sweep of the same cells after the oracle's data changed,
+or a dpc-only sweep with other bridge kwargs), as ``python -m sb3_dpc.report --replace-from`` does: the benchmark must
+be the same (only the models, their kwargs and the seeds may differ), and the folders' own rows of those models are
+not used. It may be given more than once; later groups replace earlier ones.
 """
 
 import argparse
@@ -28,34 +30,37 @@ MODELS = ("naive", "adjusted", "dpc", "oracle")
 
 
 def load_folder(
-    folder: Path, oracle_folder: Path | None = None
+    folder: Path, replace_from: list[Path] = ()
 ) -> tuple[dict[str, object], dict[tuple[str, int], dict[int, float]]]:
     """
-    The folder's environment kwargs and its errors: (model, horizon) -> seed -> raw MSE; with ``oracle_folder`` the
-    oracle's rows come from there (the report's ``--replace-from``: the same benchmark required).
+    The folder's environment kwargs and its errors: (model, horizon) -> seed -> raw MSE; the rows of the models each
+    sweep in ``replace_from`` measured come from there, in order (the report's ``--replace-from``: the same benchmark
+    required).
     """
     rows = check_sweep_rows(folder)
     for row in rows:
         if row.get("status") != "done":
             raise ValueError(f"{folder}: cell {row['cell']} is not finished (status {row.get('status')!r})")
     env_kwargs = read_grid(folder)["cells"][0]["spec"]["env_kwargs"]
-    model_rows, _, _ = model_error_rows(folder, rows, [oracle_folder] if oracle_folder is not None else [])
+    model_rows, _, _ = model_error_rows(folder, rows, replace_from)
     errors: dict[tuple[str, int], dict[int, float]] = defaultdict(dict)
     for row in model_rows:
         errors[(row["model"], row["horizon"])][row["seed"]] = row["mse"]
     return env_kwargs, errors
 
 
-def table(folders: list[Path], oracle_folders: list[Path] | None = None) -> str:
-    if oracle_folders is not None and len(oracle_folders) != len(folders):
-        raise ValueError(f"--oracle needs one folder per folder ({len(folders)}), got {len(oracle_folders)}")
+def table(folders: list[Path], replace_from: list[list[Path]] = ()) -> str:
+    """The summary table of ``folders``; each group of ``replace_from`` has one folder per folder, same order."""
+    for group in replace_from:
+        if len(group) != len(folders):
+            raise ValueError(f"--replace-from needs one folder per folder ({len(folders)}), got {len(group)}")
     lines = [
         "| task | σ | horizon | seeds | naive | adjusted | dpc | oracle | DPC / adjusted (seeds below) "
         "| dpc − adjusted ± s.e. | DPC / naive | share |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for index, folder in enumerate(folders):
-        env_kwargs, errors = load_folder(folder, None if oracle_folders is None else oracle_folders[index])
+        env_kwargs, errors = load_folder(folder, [group[index] for group in replace_from])
         task = folder.name.rsplit("_", 1)[0]
         for horizon in sorted({h for _, h in errors}):
             per_model = {model: errors.get((model, horizon), {}) for model in MODELS}
@@ -81,15 +86,19 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("folders", nargs="+", type=Path, help="model-error sweep folders (each with grid.json and rows/)")
     parser.add_argument(
+        "--replace-from",
         "--oracle",
+        dest="replace_from",
         nargs="+",
         type=Path,
-        default=None,
-        help="take the oracle's rows from these folders, one per folder, same order",
+        action="append",
+        default=[],
+        help="take the rows of the models these folders measured from them, one folder per folder, same order "
+        "(repeatable; later groups win)",
     )
     parser.add_argument("--out", type=Path, default=None, help="markdown file to write (default: print only)")
     args = parser.parse_args()
-    text = table(args.folders, args.oracle)
+    text = table(args.folders, args.replace_from)
     print(text, end="")
     if args.out is not None:
         atomic_write_text(args.out, text)

@@ -48,7 +48,7 @@ def test_proxy_noise_table_takes_the_oracle_from_the_oracle_folder(tmp_path: Pat
     )
     oracle = _sweep_folder(tmp_path / "oracle" / "Hopper_0.3", kwargs, {"oracle": [0.5, 0.5]})
     own = script.table([main]).splitlines()[-1].split(" | ")
-    replaced = script.table([main], [oracle]).splitlines()[-1].split(" | ")
+    replaced = script.table([main], [[oracle]]).splitlines()[-1].split(" | ")
     # columns: task, σ, horizon, seeds, naive, adjusted, dpc, oracle, DPC/adjusted, diff, DPC/naive, share
     assert own[7] == "9.000" and replaced[7] == "0.500"
     assert replaced[4:7] == own[4:7] == ["2.000", "1.500", "1.200"]
@@ -61,6 +61,22 @@ def test_proxy_noise_table_refuses_an_oracle_folder_of_other_cells(tmp_path: Pat
     main = _sweep_folder(tmp_path / "a" / "Hopper_0.3", {"proxy_noise": 0.3}, {m: [1.0] for m in script.MODELS})
     other = _sweep_folder(tmp_path / "b" / "Hopper_1.0", {"proxy_noise": 1.0}, {"oracle": [0.5]})
     with pytest.raises(ValueError, match="not the same cells"):
-        script.table([main], [other])
+        script.table([main], [[other]])
     with pytest.raises(ValueError, match="one folder per folder"):
-        script.table([main, main], [other])
+        script.table([main, main], [[other]])
+
+
+def test_proxy_noise_table_replaces_groups_in_order(tmp_path: Path) -> None:
+    script = _load_script("proxy_noise_table")
+    kwargs = {"proxy_noise": 1.0}
+    main = _sweep_folder(
+        tmp_path / "main" / "Hopper_1.0",
+        kwargs,
+        {"naive": [2.0, 2.0], "adjusted": [1.5, 1.5], "dpc": [1.0, 1.4], "oracle": [9.0, 9.0]},
+    )
+    oracle = _sweep_folder(tmp_path / "oracle" / "Hopper_1.0", kwargs, {"oracle": [0.5, 0.5]})
+    dpc = _sweep_folder(tmp_path / "dpc" / "Hopper_1.0", kwargs, {"dpc": [1.6, 1.2]})
+    line = script.table([main], [[oracle], [dpc]]).splitlines()[-1].split(" | ")
+    assert line[6:8] == ["1.400", "0.500"]  # dpc from the dpc folder, the oracle from the oracle folder
+    assert line[8] == "0.93 (1/2)"  # 1.4 / 1.5; seed 1 only below adjusted
+    assert line[-1] == "0.40 |"  # (2.0 - 1.4) / (2.0 - 0.5)
