@@ -324,6 +324,34 @@ def test_refit_warm_steps_regress_at_the_start_of_every_fit(tiny_data: Transitio
         tiny_model("bridge", refit_warm_steps=-1)
 
 
+def _adam_steps(model: WorldModel) -> int:
+    """The step count of Adam's state for the network's first parameter (0: no state)."""
+    state = model.optimizer.state.get(next(model.network.parameters()), {})
+    return int(state["step"]) if "step" in state else 0
+
+
+def test_reset_optimizer_on_phase_change_restarts_adam_at_each_change_of_loss(tiny_data: Transitions, tmp_path: Path) -> None:
+    kept, reset = (
+        tiny_model("bridge", warm_start_steps=2, refit_warm_steps=1, batch_size=64, reset_optimizer_on_phase_change=flag)
+        for flag in (False, True)
+    )
+    for model in (kept, reset):
+        model.fit(tiny_data, max_gradient_steps=3)  # warm, warm, moment
+    assert _adam_steps(kept) == 3
+    assert _adam_steps(reset) == 1  # cleared before the moment-loss step
+    reset.fit(tiny_data, max_gradient_steps=1)  # the refit's warm step: a change of loss again
+    assert _adam_steps(reset) == 1
+    reset.fit(tiny_data, max_gradient_steps=3)  # warm (no change: the last step was warm), then two moment steps
+    assert _adam_steps(reset) == 2
+    reset.save(tmp_path / "bridge.pt")  # the last step's phase is saved: a loaded model resets where this one would
+    loaded = WorldModel.load(tmp_path / "bridge.pt")
+    assert loaded._warm_phase is False and _adam_steps(loaded) == 2
+    loaded.fit(tiny_data, max_gradient_steps=1)
+    assert _adam_steps(loaded) == 1
+    with pytest.raises(ValueError, match="reset_optimizer_on_phase_change must be True or False, got 1"):
+        tiny_model("bridge", reset_optimizer_on_phase_change=1)
+
+
 def test_nll_warm_start_fits_a_variance_head_then_the_moment_loss_on_the_mean(tiny_data: Transitions) -> None:
     from sb3_dpc.world_models.kernels import mmr_loss
     from sb3_dpc.world_models.naive import GaussianEnsemble

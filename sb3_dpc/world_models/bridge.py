@@ -77,7 +77,11 @@ class BridgeWorldModel(WorldModel):
         further and never used for prediction). Measured (``results/model_error/bridge_variants/``, 10k rows, seed 0):
         where W nearly pins down U it closes about a third of the gap to the adjusted model on Swimmer (0.0204 -> 0.0169;
         adjusted 0.0110) and moves HalfCheetah within single-seed noise (0.100 -> 0.096); where W is noisy it is worse
-        in 3 of 4 cells (proxy noise 0.3 and 1.0), so the default is "mse"
+        in 3 of 4 cells (proxy noise 0.3 and 1.0), so the default is "mse". On the analytic env
+        (``bridge_variants/v6_linear.md``, 5k rows, 3 seeds) it is the regression and no more: 1-step standardised error
+        0.022 where W pins down U (default 0.027, adjusted 0.037) and 0.056 with proxy noise 0.5, the adjusted model's
+        0.059 (default 0.031): every fit stopped by patience right after the warm start (epoch 81 = 500 steps +
+        patience 10), keeping the warm start's held-out snapshot
     :param refit_warm_steps: gradient steps at the start of every fit after the first warm start is over that minimise
         the warm-start loss again before the moment loss (0: none). In the SB3 loop each fit sees new states of the
         changing policy, and the moment loss, with its kernel over (s, a, z), is a weak learner of how y depends on s:
@@ -87,7 +91,18 @@ class BridgeWorldModel(WorldModel):
         has the same λ term throughout, the warm start included; it anchors h to the (s, a, w) regression where the
         kernel moments carry little signal. Measured
         (``results/model_error/bridge_variants/``, 10k rows, seed 0): λ 0.03-0.3 cut the reward error 1.5-3.5x and
-        Swimmer's state error 15-20 %, and raised HalfCheetah's state error 20-100 %, so the default is 0
+        Swimmer's state error 15-20 %, and raised HalfCheetah's state error 20-100 %, so the default is 0. At λ = 1 the
+        squared error outweighs the moment loss by orders of magnitude, so the fit is the regression: with
+        ``warm_start_loss="nll"`` it beats the default on MuJoCo at the seed's proxy noise
+        (``bridge_variants/v5_nll_anchor.md``) but on the analytic env with proxy noise 0.5 it is the adjusted model
+        (1-step 0.056 against adjusted 0.059 and the default's 0.031, ``v6_linear.md``): it does not deconfound
+    :param reset_optimizer_on_phase_change: clear Adam's moment estimates whenever the training loss changes between
+        the warm-start loss and the moment loss (at the end of the warm start, and at both ends of every fit's
+        ``refit_warm_steps``): Adam's running moments are scaled to the gradients of the loss they were gathered on,
+        and the two losses differ in scale. Measured on the analytic
+        env (``bridge_variants/v6_linear.md``, 5k rows, 3 seeds): 1-step error as without (0.029 / 0.033 against 0.027 /
+        0.031 at proxy noise 0.05 / 0.5), 5-step at proxy noise 0.5 twice as large (0.211 against 0.097), so the
+        default is False
     :param holdout_ratio: held-out fraction
     :param max_holdout: cap on held-out rows
     :param patience: epochs without improvement before stopping
@@ -123,6 +138,7 @@ class BridgeWorldModel(WorldModel):
         warm_start_loss: str = "mse",
         refit_warm_steps: int = 0,
         regression_weight: float = 0.0,
+        reset_optimizer_on_phase_change: bool = False,
         holdout_ratio: float = 0.2,
         max_holdout: int = 5000,
         patience: int = 5,
@@ -168,6 +184,8 @@ class BridgeWorldModel(WorldModel):
             raise ValueError('warm_start_loss="nll" needs warm_start_steps >= 1 (without a warm start it trains nothing)')
         check_number("refit_warm_steps", refit_warm_steps, 0, integer=True)
         check_number("regression_weight", regression_weight, 0.0)
+        if not isinstance(reset_optimizer_on_phase_change, (bool, np.bool_)):
+            raise ValueError(f"reset_optimizer_on_phase_change must be True or False, got {reset_optimizer_on_phase_change!r}")
         self.proxy_w_dim = proxy_w_dim
         self.proxy_z_dim = proxy_z_dim
         self.statistic = statistic
@@ -181,6 +199,8 @@ class BridgeWorldModel(WorldModel):
         self.refit_warm_steps = refit_warm_steps
         self._fit_steps = 0  # gradient steps of the current fit
         self.regression_weight = regression_weight
+        self.reset_optimizer_on_phase_change = bool(reset_optimizer_on_phase_change)
+        self._warm_phase: bool | None = None  # the phase of the last gradient step (None: none yet)
         self.gradient_steps_done = 0
         self.proxy_w_sampler = make_proxy_sampler(proxy_sampler, **(proxy_sampler_kwargs or {}))
         self._setup_model()
@@ -270,6 +290,9 @@ class BridgeWorldModel(WorldModel):
 
     def _training_loss(self, train: TensorDict, rows: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         warming_up = self._warming_up()
+        if self.reset_optimizer_on_phase_change and self._warm_phase is not None and warming_up != self._warm_phase:
+            self.optimizer.state.clear()  # Adam starts its moments (and bias correction) anew on the new loss
+        self._warm_phase = warming_up
         self.gradient_steps_done += 1
         self._fit_steps += 1
         if warming_up and self.warm_start_loss == "nll":
@@ -371,9 +394,12 @@ class BridgeWorldModel(WorldModel):
             "residual_var": self.residual_var,
             "proxy_w_sampler": self.proxy_w_sampler.tensors,
             "gradient_steps_done": th.tensor(self.gradient_steps_done),
+            "warm_phase": th.tensor(-1 if self._warm_phase is None else int(self._warm_phase)),
         }
 
     def _load_extra_state(self, state: dict[str, Any]) -> None:
         self.residual_var = state["residual_var"].to(self.device)
         self.gradient_steps_done = int(state.get("gradient_steps_done", 0))  # 0 for models saved before it existed
+        phase = int(state.get("warm_phase", -1))  # unknown for models saved before it existed
+        self._warm_phase = None if phase < 0 else bool(phase)
         self.proxy_w_sampler.tensors = {key: value.to(self.device) for key, value in state["proxy_w_sampler"].items()}
