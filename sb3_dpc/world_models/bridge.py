@@ -101,8 +101,9 @@ class BridgeWorldModel(WorldModel):
         ``refit_warm_steps``): Adam's running moments are scaled to the gradients of the loss they were gathered on,
         and the two losses differ in scale. Measured on the analytic
         env (``bridge_variants/v6_linear.md``, 5k rows, 3 seeds): 1-step error as without (0.029 / 0.033 against 0.027 /
-        0.031 at proxy noise 0.05 / 0.5), 5-step at proxy noise 0.5 twice as large (0.211 against 0.097), so the
-        default is False
+        0.031 at proxy noise 0.05 / 0.5), 5-step at proxy noise 0.5 twice as large (0.211 against 0.097); after a
+        ``warm_start_loss="nll"`` warm start 1-step 0.033 at proxy noise 0.5 (the moment phase then runs) and 5-step
+        0.273, so the default is False
     :param holdout_ratio: held-out fraction
     :param max_holdout: cap on held-out rows
     :param patience: epochs without improvement before stopping
