@@ -401,6 +401,29 @@ def test_regression_weight_adds_the_squared_error_to_the_moment_loss(tiny_data: 
         tiny_model("bridge", regression_weight=-0.1)
 
 
+def test_moment_weight_zero_leaves_the_regression_only(tiny_data: Transitions) -> None:
+    anchored, regression = (
+        tiny_model("bridge", warm_start_steps=0, regression_weight=1.0, moment_weight=mu, seed=1) for mu in (1.0, 0.0)
+    )
+    permutation = np.random.default_rng(0).permutation(tiny_data.n_transitions)
+    (train, holdout), (train_r, holdout_r) = (
+        m._prepare_fit(tiny_data, permutation[120:], permutation[:120]) for m in (anchored, regression)
+    )
+    rows = th.as_tensor(np.random.default_rng(1).integers(0, 480, size=(anchored.ensemble_size, 64)))
+    with th.no_grad():
+        _, with_moment = anchored._training_loss(train, rows)
+        _, squared_error = regression._training_loss(train_r, rows)
+        residuals = train["targets"][rows] - anchored.network(train["inputs"][rows])
+        th.testing.assert_close(squared_error, (residuals**2).sum(dim=2).mean(dim=1))
+        assert not th.allclose(with_moment, squared_error)
+        held_out = regression._holdout_residuals(holdout_r)
+        th.testing.assert_close(regression._holdout_loss(holdout_r), (held_out**2).sum(dim=3).mean(dim=(1, 2)))
+    with pytest.raises(ValueError, match="moment_weight=0 needs regression_weight > 0"):
+        tiny_model("bridge", moment_weight=0.0)
+    with pytest.raises(ValueError, match="moment_weight must be a finite number >= 0"):
+        tiny_model("bridge", moment_weight=-1.0)
+
+
 def test_proxy_samplers_draw_from_the_right_rows() -> None:
     obs = th.arange(100, dtype=th.float32)[:, None]
     proxy_w = obs * 10.0

@@ -96,6 +96,10 @@ class BridgeWorldModel(WorldModel):
         ``warm_start_loss="nll"`` it beats the default on MuJoCo at the seed's proxy noise
         (``bridge_variants/v5_nll_anchor.md``) but on the analytic env with proxy noise 0.5 it is the adjusted model
         (1-step 0.056 against adjusted 0.059 and the default's 0.031, ``v6_linear.md``): it does not deconfound
+    :param moment_weight: μ >= 0, the weight of the MMR loss in the training loss after the warm start and in the
+        held-out criterion (default 1). μ = 0 with ``regression_weight`` λ > 0 turns the moment loss off: the fit is the
+        (s, a, w) regression with this network and warm start, integrated over p(w | s) as the bridge is — the
+        ablation that tells a variant's moment loss from its learner
     :param reset_optimizer_on_phase_change: clear Adam's moment estimates whenever the training loss changes between
         the warm-start loss and the moment loss (at the end of the warm start, and at both ends of every fit's
         ``refit_warm_steps``): Adam's running moments are scaled to the gradients of the loss they were gathered on,
@@ -139,6 +143,7 @@ class BridgeWorldModel(WorldModel):
         warm_start_loss: str = "mse",
         refit_warm_steps: int = 0,
         regression_weight: float = 0.0,
+        moment_weight: float = 1.0,
         reset_optimizer_on_phase_change: bool = False,
         holdout_ratio: float = 0.2,
         max_holdout: int = 5000,
@@ -185,6 +190,9 @@ class BridgeWorldModel(WorldModel):
             raise ValueError('warm_start_loss="nll" needs warm_start_steps >= 1 (without a warm start it trains nothing)')
         check_number("refit_warm_steps", refit_warm_steps, 0, integer=True)
         check_number("regression_weight", regression_weight, 0.0)
+        check_number("moment_weight", moment_weight, 0.0)
+        if moment_weight == 0 and regression_weight == 0:
+            raise ValueError("moment_weight=0 needs regression_weight > 0 (otherwise nothing is trained after the warm start)")
         if not isinstance(reset_optimizer_on_phase_change, (bool, np.bool_)):
             raise ValueError(f"reset_optimizer_on_phase_change must be True or False, got {reset_optimizer_on_phase_change!r}")
         self.proxy_w_dim = proxy_w_dim
@@ -200,6 +208,7 @@ class BridgeWorldModel(WorldModel):
         self.refit_warm_steps = refit_warm_steps
         self._fit_steps = 0  # gradient steps of the current fit
         self.regression_weight = regression_weight
+        self.moment_weight = moment_weight
         self.reset_optimizer_on_phase_change = bool(reset_optimizer_on_phase_change)
         self._warm_phase: bool | None = None  # the phase of the last gradient step (None: none yet)
         self.gradient_steps_done = 0
@@ -309,7 +318,7 @@ class BridgeWorldModel(WorldModel):
             with th.no_grad():
                 kernel = self._kernel(train["instruments"][rows])
             # seed eq. 9 + eq. 24 per member (U- or V-statistic), plus the l2 term
-            member_losses = mmr_loss(residuals, kernel, self.statistic)
+            member_losses = self.moment_weight * mmr_loss(residuals, kernel, self.statistic)
             if self.regression_weight > 0:
                 member_losses = member_losses + self.regression_weight * (residuals**2).sum(dim=2).mean(dim=1)
         return member_losses.sum() + self._weight_decay_loss(), member_losses
@@ -325,7 +334,7 @@ class BridgeWorldModel(WorldModel):
 
     def _holdout_loss(self, holdout: TensorDict) -> th.Tensor:
         residuals = self._holdout_residuals(holdout)
-        loss = mmr_loss(residuals, holdout["kernels"], "U").mean(dim=1)
+        loss = self.moment_weight * mmr_loss(residuals, holdout["kernels"], "U").mean(dim=1)
         if self.regression_weight > 0:
             loss = loss + self.regression_weight * (residuals**2).sum(dim=3).mean(dim=(1, 2))
         return loss
