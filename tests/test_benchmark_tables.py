@@ -38,14 +38,16 @@ def _sweep_folder(path: Path, env_kwargs: dict, errors: dict[str, list[float]]) 
     return path
 
 
+def _main_folder(tmp_path: Path, env_kwargs: dict) -> Path:
+    """Two seeds of naive 2.0, adjusted 1.5, dpc 1.0 / 1.4 and a bad oracle 9.0, in ``main/Hopper_<σ>``."""
+    errors = {"naive": [2.0, 2.0], "adjusted": [1.5, 1.5], "dpc": [1.0, 1.4], "oracle": [9.0, 9.0]}
+    return _sweep_folder(tmp_path / "main" / f"Hopper_{env_kwargs['proxy_noise']}", env_kwargs, errors)
+
+
 def test_proxy_noise_table_takes_the_oracle_from_the_oracle_folder(tmp_path: Path) -> None:
     script = _load_script("proxy_noise_table")
     kwargs = {"proxy_noise": 0.3}
-    main = _sweep_folder(
-        tmp_path / "main" / "Hopper_0.3",
-        kwargs,
-        {"naive": [2.0, 2.0], "adjusted": [1.5, 1.5], "dpc": [1.0, 1.4], "oracle": [9.0, 9.0]},
-    )
+    main = _main_folder(tmp_path, kwargs)
     oracle = _sweep_folder(tmp_path / "oracle" / "Hopper_0.3", kwargs, {"oracle": [0.5, 0.5]})
     own = script.table([main]).splitlines()[-1].split(" | ")
     replaced = script.table([main], [[oracle]]).splitlines()[-1].split(" | ")
@@ -69,11 +71,7 @@ def test_proxy_noise_table_refuses_an_oracle_folder_of_other_cells(tmp_path: Pat
 def test_proxy_noise_table_replaces_groups_in_order(tmp_path: Path) -> None:
     script = _load_script("proxy_noise_table")
     kwargs = {"proxy_noise": 1.0}
-    main = _sweep_folder(
-        tmp_path / "main" / "Hopper_1.0",
-        kwargs,
-        {"naive": [2.0, 2.0], "adjusted": [1.5, 1.5], "dpc": [1.0, 1.4], "oracle": [9.0, 9.0]},
-    )
+    main = _main_folder(tmp_path, kwargs)
     oracle = _sweep_folder(tmp_path / "oracle" / "Hopper_1.0", kwargs, {"oracle": [0.5, 0.5]})
     dpc = _sweep_folder(tmp_path / "dpc" / "Hopper_1.0", kwargs, {"dpc": [1.6, 1.2]})
     line = script.table([main], [[oracle], [dpc]]).splitlines()[-1].split(" | ")

@@ -315,10 +315,12 @@ class BridgeWorldModel(WorldModel):
         if warming_up:
             member_losses = (residuals**2).mean(dim=(1, 2))  # the warm start: the (s, a, w) regression
         else:
-            with th.no_grad():
-                kernel = self._kernel(train["instruments"][rows])
-            # seed eq. 9 + eq. 24 per member (U- or V-statistic), plus the l2 term
-            member_losses = self.moment_weight * mmr_loss(residuals, kernel, self.statistic)
+            member_losses = residuals.new_zeros(residuals.shape[0])
+            if self.moment_weight > 0:  # moment_weight 0: no kernel to build on this hot path
+                with th.no_grad():
+                    kernel = self._kernel(train["instruments"][rows])
+                # seed eq. 9 + eq. 24 per member (U- or V-statistic), plus the l2 term
+                member_losses = self.moment_weight * mmr_loss(residuals, kernel, self.statistic)
             if self.regression_weight > 0:
                 member_losses = member_losses + self.regression_weight * (residuals**2).sum(dim=2).mean(dim=1)
         return member_losses.sum() + self._weight_decay_loss(), member_losses
@@ -334,7 +336,9 @@ class BridgeWorldModel(WorldModel):
 
     def _holdout_loss(self, holdout: TensorDict) -> th.Tensor:
         residuals = self._holdout_residuals(holdout)
-        loss = self.moment_weight * mmr_loss(residuals, holdout["kernels"], "U").mean(dim=1)
+        loss = residuals.new_zeros(residuals.shape[0])
+        if self.moment_weight > 0:
+            loss = self.moment_weight * mmr_loss(residuals, holdout["kernels"], "U").mean(dim=1)
         if self.regression_weight > 0:
             loss = loss + self.regression_weight * (residuals**2).sum(dim=3).mean(dim=(1, 2))
         return loss
