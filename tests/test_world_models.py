@@ -352,6 +352,93 @@ def test_reset_optimizer_on_phase_change_restarts_adam_at_each_change_of_loss(ti
         tiny_model("bridge", reset_optimizer_on_phase_change=1)
 
 
+def test_moment_learning_rate_is_adams_step_size_in_the_moment_phase_only(tiny_data: Transitions, tmp_path: Path) -> None:
+    def step_sizes(model: WorldModel) -> set[float]:
+        return {group["lr"] for group in model.optimizer.param_groups}
+
+    model = tiny_model("bridge", warm_start_steps=2, refit_warm_steps=1, batch_size=64, moment_learning_rate=1e-4)
+    model.fit(tiny_data, max_gradient_steps=2)  # the warm start only
+    assert step_sizes(model) == {model.learning_rate}
+    model.fit(tiny_data, max_gradient_steps=1)  # the refit's warm step
+    assert step_sizes(model) == {model.learning_rate}
+    model.fit(tiny_data, max_gradient_steps=2)  # warm, then moment
+    assert step_sizes(model) == {1e-4}
+    model.save(tmp_path / "bridge.pt")
+    loaded = WorldModel.load(tmp_path / "bridge.pt")
+    assert loaded.moment_learning_rate == 1e-4 and step_sizes(loaded) == {1e-4}
+    loaded.fit(tiny_data, max_gradient_steps=1)  # a refit's warm step goes back to learning_rate
+    assert step_sizes(loaded) == {loaded.learning_rate}
+    default = tiny_model("bridge", warm_start_steps=1, batch_size=64)
+    default.fit(tiny_data, max_gradient_steps=2)
+    assert step_sizes(default) == {default.learning_rate}
+    with pytest.raises(ValueError, match="moment_learning_rate must be"):
+        tiny_model("bridge", moment_learning_rate=0.0)
+
+
+@pytest.mark.parametrize("warm_start_loss", ["mse", "nll"])
+def test_moment_correction_fits_the_regression_then_a_linear_correction_by_the_moment_loss(
+    tiny_data: Transitions, tmp_path: Path, warm_start_loss: str
+) -> None:
+    from sb3_dpc.world_models.bridge import CorrectedBridge
+    from sb3_dpc.world_models.kernels import mmr_loss
+
+    def fitted(**kwargs: object) -> WorldModel:
+        model = tiny_model(
+            "bridge", warm_start_loss=warm_start_loss, warm_start_steps=2, moment_correction="linear", batch_size=64, **kwargs
+        )
+        model.fit(tiny_data, max_epochs=3)
+        return model
+
+    model, regression_only = fitted(), fitted(moment_weight=0.0)
+    assert isinstance(model.network, CorrectedBridge) and model._stage is None
+    # the regression stage is the same in both (same seed, same split): g is equal, and only the full model has a δ
+    for fitted_g, ablated_g in zip(
+        model._regression_network.parameters(), regression_only._regression_network.parameters(), strict=True
+    ):
+        th.testing.assert_close(fitted_g, ablated_g)
+    assert model.network.correction.weight.abs().sum() > 0
+    assert not regression_only.network.correction.weight.any() and not regression_only.network.correction.bias.any()
+    permutation = np.random.default_rng(0).permutation(tiny_data.n_transitions)
+    train, holdout = model._prepare_fit(tiny_data, permutation[120:], permutation[:120])
+    rows = th.as_tensor(np.random.default_rng(1).integers(0, 480, size=(model.ensemble_size, 64)))
+    inputs, targets = train["inputs"][rows], train["targets"][rows]
+    correction = model.network.correction
+    th.testing.assert_close(model._mean(inputs), model._regression_mean(inputs) + correction(inputs))
+    model._stage = "correction"  # a correction step: the MMR loss of y - g - δ, with gradient to δ only
+    with th.no_grad():
+        expected = mmr_loss(targets - model._mean(inputs), model._kernel(train["instruments"][rows]), "U")
+    model.optimizer.zero_grad()
+    loss, member_losses = model._training_loss(train, rows)
+    th.testing.assert_close(member_losses, expected)
+    loss.backward()
+    assert correction.weight.grad.abs().sum() > 0
+    assert all(param.grad is None for param in model._regression_network.parameters())
+    with th.no_grad():
+        th.testing.assert_close(
+            model._holdout_loss(holdout), mmr_loss(model._holdout_residuals(holdout), holdout["kernels"], "U").mean(dim=1)
+        )
+        model._stage = "regression"  # g's squared error, with no gradient to δ
+        regression_error = (
+            holdout["targets"] - model._regression_mean(holdout["inputs"]).view(model.ensemble_size, *holdout["targets"].shape)
+        ) ** 2
+        th.testing.assert_close(model._holdout_loss(holdout), regression_error.mean(dim=(1, 2, 3)))
+    model.optimizer.zero_grad()
+    loss, member_losses = model._training_loss(train, rows)  # after the warm start: g's squared error, whatever its loss
+    th.testing.assert_close(member_losses, ((targets - model._regression_mean(inputs)) ** 2).mean(dim=(1, 2)))
+    loss.backward()
+    assert correction.weight.grad is None
+    model._stage = None
+    model.save(tmp_path / "bridge.pt")
+    loaded = WorldModel.load(tmp_path / "bridge.pt")
+    obs, action = tiny_data.obs[:7], tiny_data.action[:7]
+    for before, after in zip(model.predict(obs, action), loaded.predict(obs, action), strict=True):
+        np.testing.assert_allclose(before, after)
+    with pytest.raises(ValueError, match=r"moment_correction must be one of \(None, 'linear'\)"):
+        tiny_model("bridge", moment_correction="mlp")
+    with pytest.raises(ValueError, match="needs regression_weight=0 and refit_warm_steps=0"):
+        tiny_model("bridge", moment_correction="linear", refit_warm_steps=5)
+
+
 def test_nll_warm_start_fits_a_variance_head_then_the_moment_loss_on_the_mean(tiny_data: Transitions) -> None:
     from sb3_dpc.world_models.kernels import mmr_loss
     from sb3_dpc.world_models.naive import GaussianEnsemble

@@ -5,11 +5,12 @@ from typing import Any
 
 import numpy as np
 import torch as th
+from torch import nn
 
 from sb3_dpc.utils import check_number
 from sb3_dpc.world_models.base import TensorDict, Transitions, WorldModel
 from sb3_dpc.world_models.kernels import STATISTICS, Statistic, median_bandwidth, mmr_loss, product_rbf_kernel
-from sb3_dpc.world_models.layers import EnsembleMLP, Normalizer
+from sb3_dpc.world_models.layers import EnsembleLinear, EnsembleMLP, Normalizer
 from sb3_dpc.world_models.naive import MBPO_HIDDEN_SIZES, MBPO_WEIGHT_DECAYS, GaussianEnsemble, gaussian_nll
 from sb3_dpc.world_models.proxy_samplers import make_proxy_sampler, proxy_rows
 
@@ -19,6 +20,45 @@ MEDIAN_HEURISTIC_ROWS = 128
 
 #: losses of the warm start: the squared error of h, or the Gaussian negative log-likelihood of a variance head
 WARM_START_LOSSES = ("mse", "nll")
+
+#: what the moment loss trains: the whole network (None), or a linear correction on top of the regression network
+MOMENT_CORRECTIONS = (None, "linear")
+
+
+class CorrectedBridge(nn.Module):
+    """
+    h(x) = g(x) + δ(x): a regression network g (an ensemble MLP, or a Gaussian ensemble whose mean is used) and, per
+    member, a linear correction δ(x) = x W + b of the same standardised inputs x = (s, a, w), initialised to zero.
+
+    :param base: the network g
+    :param ensemble_size: members E
+    :param in_features: input size
+    :param out_features: output size
+    :param generator: torch generator (the correction's initial weights are drawn, then zeroed)
+    """
+
+    def __init__(
+        self,
+        base: EnsembleMLP | GaussianEnsemble,
+        ensemble_size: int,
+        in_features: int,
+        out_features: int,
+        generator: th.Generator,
+    ) -> None:
+        super().__init__()
+        self.base = base
+        self.correction = EnsembleLinear(ensemble_size, in_features, out_features, generator)
+        with th.no_grad():
+            self.correction.weight.zero_()
+
+    def base_mean(self, x: th.Tensor, members: th.Tensor | None = None) -> th.Tensor:
+        """g(x), (M, n, out)."""
+        out = self.base(x, members)
+        return out[0] if isinstance(self.base, GaussianEnsemble) else out
+
+    def forward(self, x: th.Tensor, members: th.Tensor | None = None) -> th.Tensor:
+        """h(x) = g(x) + δ(x), (M, n, out)."""
+        return self.base_mean(x, members) + self.correction(x, members)
 
 
 class BridgeWorldModel(WorldModel):
@@ -108,6 +148,22 @@ class BridgeWorldModel(WorldModel):
         0.031 at proxy noise 0.05 / 0.5), 5-step at proxy noise 0.5 twice as large (0.211 against 0.097); after a
         ``warm_start_loss="nll"`` warm start 1-step 0.033 at proxy noise 0.5 (the moment phase then runs) and 5-step
         0.273, so the default is False
+    :param moment_learning_rate: Adam's step size while the moment loss trains (None: ``learning_rate`` throughout); the
+        warm start and every ``refit_warm_steps`` use ``learning_rate``. Measured on the analytic env
+        (``bridge_variants/v9_linear.md``, 5k rows, 3 seeds) after an NLL warm start with the optimizer reset: 3e-4 / 1e-4
+        cut the 5-step error at proxy noise 0.5 from 0.273 to 0.073 (default bridge 0.097) but raised it where W pins down
+        U (0.149 / 0.146 against the default's 0.105 and the NLL regression's 0.040); on HalfCheetah at the seed's proxy
+        noise (seed 0) 1-step 0.105 against naive 0.089: the moment phase still degrades the regression. Default None
+    :param moment_correction: None: the moment loss trains the whole network h. "linear": h(s, a, w) = g(s, a, w) +
+        δ(s, a, w), where g is the (s, a, w) regression network and δ a linear map of the same standardised inputs per
+        member (:class:`CorrectedBridge`, zero at the start), and every fit has two stages on one held-out split: g by
+        the warm-start loss for the model's first ``warm_start_steps`` and the squared error after them (early stopping
+        on g's held-out squared error, patience not counted during the warm start), then δ alone by the moment loss on
+        the residual y − g − δ (early stopping on the held-out U-statistic of h), each stage with the fit's caps. The
+        regression learns how y depends on s from every row; the kernel moments, a weak learner of that dependence in
+        high dimensions, fit only the low-dimensional correction that takes the regression on a noisy proxy to a
+        bridge. Needs ``regression_weight`` 0 and ``refit_warm_steps`` 0; ``moment_weight`` 0 leaves the regression
+        alone (the ablation). Measured: ``results/model_error/bridge_variants/README.md`` (v10)
     :param holdout_ratio: held-out fraction
     :param max_holdout: cap on held-out rows
     :param patience: epochs without improvement before stopping
@@ -119,7 +175,7 @@ class BridgeWorldModel(WorldModel):
     :param seed: seed of the model's torch generator
     """
 
-    network: EnsembleMLP | GaussianEnsemble
+    network: EnsembleMLP | GaussianEnsemble | CorrectedBridge
 
     def __init__(
         self,
@@ -145,6 +201,8 @@ class BridgeWorldModel(WorldModel):
         regression_weight: float = 0.0,
         moment_weight: float = 1.0,
         reset_optimizer_on_phase_change: bool = False,
+        moment_learning_rate: float | None = None,
+        moment_correction: str | None = None,
         holdout_ratio: float = 0.2,
         max_holdout: int = 5000,
         patience: int = 5,
@@ -191,8 +249,11 @@ class BridgeWorldModel(WorldModel):
         check_number("refit_warm_steps", refit_warm_steps, 0, integer=True)
         check_number("regression_weight", regression_weight, 0.0)
         check_number("moment_weight", moment_weight, 0.0)
-        if moment_weight == 0 and regression_weight == 0:
-            raise ValueError("moment_weight=0 needs regression_weight > 0 (otherwise nothing is trained after the warm start)")
+        if moment_weight == 0 and regression_weight == 0 and moment_correction is None:
+            raise ValueError(
+                "moment_weight=0 needs regression_weight > 0 or a moment_correction (otherwise nothing is trained after "
+                "the warm start)"
+            )
         if not isinstance(reset_optimizer_on_phase_change, (bool, np.bool_)):
             raise ValueError(f"reset_optimizer_on_phase_change must be True or False, got {reset_optimizer_on_phase_change!r}")
         self.proxy_w_dim = proxy_w_dim
@@ -210,28 +271,60 @@ class BridgeWorldModel(WorldModel):
         self.regression_weight = regression_weight
         self.moment_weight = moment_weight
         self.reset_optimizer_on_phase_change = bool(reset_optimizer_on_phase_change)
+        if moment_learning_rate is not None:
+            check_number("moment_learning_rate", moment_learning_rate, 0.0, open_low=True, what=" or None")
+        self.moment_learning_rate = moment_learning_rate
+        if moment_correction not in MOMENT_CORRECTIONS:
+            raise ValueError(f"moment_correction must be one of {MOMENT_CORRECTIONS}, got {moment_correction!r}")
+        if moment_correction is not None and (regression_weight > 0 or refit_warm_steps > 0):
+            raise ValueError(
+                f"moment_correction={moment_correction!r} fits the regression in full at every fit: it needs "
+                f"regression_weight=0 and refit_warm_steps=0, got {regression_weight!r} and {refit_warm_steps!r}"
+            )
+        self.moment_correction = moment_correction
+        self._stage: str | None = None  # "regression" / "correction" while a corrected bridge fits
         self._warm_phase: bool | None = None  # the phase of the last gradient step (None: none yet)
         self.gradient_steps_done = 0
         self.proxy_w_sampler = make_proxy_sampler(proxy_sampler, **(proxy_sampler_kwargs or {}))
         self._setup_model()
         self.residual_var = th.ones(ensemble_size, self.output_dim, device=self.device)
 
-    def _build_network(self) -> EnsembleMLP | GaussianEnsemble:
+    def _build_network(self) -> EnsembleMLP | GaussianEnsemble | CorrectedBridge:
         n_inputs = self.obs_dim + self.action_dim + self.proxy_w_dim
         network_class = GaussianEnsemble if self.warm_start_loss == "nll" else EnsembleMLP
-        return network_class(
+        base = network_class(
             self.ensemble_size, n_inputs, self.output_dim, self.hidden_sizes, self.weight_decays, self._generator
         )
+        if self.moment_correction is None:
+            return base
+        return CorrectedBridge(base, self.ensemble_size, n_inputs, self.output_dim, self._generator)
+
+    @property
+    def _regression_network(self) -> EnsembleMLP | GaussianEnsemble:
+        """The network the warm start trains (g of a :class:`CorrectedBridge`, else the whole network)."""
+        return self.network.base if isinstance(self.network, CorrectedBridge) else self.network
+
+    def _regression_mean(self, inputs: th.Tensor, members: th.Tensor | None = None) -> th.Tensor:
+        """The regression network's mean in standardised target units, (M, n, ds + 1) (h itself without a correction)."""
+        out = self._regression_network(inputs, members)
+        return out[0] if isinstance(out, tuple) else out
 
     def _mean(self, inputs: th.Tensor, members: th.Tensor | None = None) -> th.Tensor:
         """h of standardised inputs in standardised target units, (M, n, ds + 1) (the mean head of an "nll" network)."""
-        out = self.network(inputs, members)
-        return out[0] if isinstance(self.network, GaussianEnsemble) else out
+        if isinstance(self.network, CorrectedBridge):
+            return self.network(inputs, members)
+        return self._regression_mean(inputs, members)
 
     def _weight_decay_loss(self) -> th.Tensor:
-        """The l2 term λ||θ||² of seed eq. 9."""
-        mlp = self.network.mlp if isinstance(self.network, GaussianEnsemble) else self.network
-        return mlp.weight_decay_loss()
+        """
+        The l2 term λ||θ||² of seed eq. 9, of what the current step trains: a corrected bridge's g in its regression
+        stage, its correction (with the output layer's coefficient) in the correction stage.
+        """
+        network = self._regression_network
+        correction = self.network.correction if isinstance(self.network, CorrectedBridge) else None
+        if correction is not None and self._stage == "correction":
+            return 0.5 * self.weight_decays[-1] * correction.weight.pow(2).sum()
+        return (network.mlp if isinstance(network, GaussianEnsemble) else network).weight_decay_loss()
 
     def _build_normalizers(self) -> dict[str, Normalizer]:
         return {
@@ -264,6 +357,45 @@ class BridgeWorldModel(WorldModel):
         if self.discrete_action:
             kernel = kernel * (action[..., :, None, :] == action[..., None, :, :]).all(dim=-1)
         return kernel
+
+    def fit(
+        self,
+        data: Transitions,
+        max_epochs: int | None = None,
+        max_gradient_steps: int | None = None,
+        max_rows: int | None = None,
+    ) -> dict[str, float]:
+        """
+        See :meth:`WorldModel.fit`. With ``moment_correction`` a fit has two stages on one held-out split (the
+        generator is replayed): the regression g with the warm-start loss, early stopping on g's held-out squared
+        error, then the correction δ with the moment loss, early stopping on the held-out U-statistic of h = g + δ;
+        each stage has the call's caps. The returned ``epochs``, ``gradient_steps`` and ``fit_seconds`` are the sums
+        of both, ``regression_holdout_loss`` / ``regression_epochs`` are the first stage's; the rest is the second's.
+        """
+        if self.moment_correction is None:
+            return super().fit(data, max_epochs, max_gradient_steps, max_rows)
+        generator_state = self._generator.get_state()
+        try:
+            self._stage = "regression"
+            regression = super().fit(data, max_epochs, max_gradient_steps, max_rows)
+            if self.moment_weight == 0:  # the ablation: the regression alone
+                return {
+                    **regression,
+                    "regression_holdout_loss": regression["holdout_loss"],
+                    "regression_epochs": regression["epochs"],
+                }
+            self._generator.set_state(generator_state)  # the same split, so δ is judged on rows g never saw
+            self._stage = "correction"
+            correction = super().fit(data, max_epochs, max_gradient_steps, max_rows)
+        finally:
+            self._stage = None
+        summed = {key: regression[key] + correction[key] for key in ("epochs", "gradient_steps", "fit_seconds")}
+        return {
+            **correction,
+            **summed,
+            "regression_holdout_loss": regression["holdout_loss"],
+            "regression_epochs": regression["epochs"],
+        }
 
     def _prepare_fit(
         self, data: Transitions, train_rows: np.ndarray, holdout_rows: np.ndarray
@@ -299,19 +431,33 @@ class BridgeWorldModel(WorldModel):
         return train, holdout
 
     def _training_loss(self, train: TensorDict, rows: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        warming_up = self._warming_up()
+        corrected = isinstance(self.network, CorrectedBridge)
+        warming_up = self._stage == "regression" if corrected else self._warming_up()
+        # a corrected bridge's regression stage: the warm-start loss for the first warm_start_steps, then the squared error
+        nll_step = self.warm_start_loss == "nll" and (self._warming_up() if corrected else warming_up)
         if self.reset_optimizer_on_phase_change and self._warm_phase is not None and warming_up != self._warm_phase:
             self.optimizer.state.clear()  # Adam starts its moments (and bias correction) anew on the new loss
+        if self.moment_learning_rate is not None and warming_up != self._warm_phase:
+            for group in self.optimizer.param_groups:
+                group["lr"] = self.learning_rate if warming_up else self.moment_learning_rate
         self._warm_phase = warming_up
         self.gradient_steps_done += 1
         self._fit_steps += 1
-        if warming_up and self.warm_start_loss == "nll":
+        inputs, targets = train["inputs"][rows], train["targets"][rows]
+        if nll_step:
             # the warm start as the naive model's learner on (s, a, w)
-            mean, logvar = self.network(train["inputs"][rows])
-            member_losses = gaussian_nll(mean, logvar, train["targets"][rows])
-            loss = member_losses.sum() + self._weight_decay_loss() + self.network.logvar_bound_penalty()
+            network = self._regression_network
+            mean, logvar = network(inputs)
+            member_losses = gaussian_nll(mean, logvar, targets)
+            loss = member_losses.sum() + self._weight_decay_loss() + network.logvar_bound_penalty()
             return loss, member_losses
-        residuals = train["targets"][rows] - self._mean(train["inputs"][rows])
+        if corrected and not warming_up:
+            # the correction stage: the moment loss of y - g - δ trains δ; g needs no graph
+            with th.no_grad():
+                regression = self._regression_mean(inputs)
+            residuals = targets - regression - self.network.correction(inputs)
+        else:
+            residuals = targets - self._regression_mean(inputs)
         if warming_up:
             member_losses = (residuals**2).mean(dim=(1, 2))  # the warm start: the (s, a, w) regression
         else:
@@ -326,15 +472,20 @@ class BridgeWorldModel(WorldModel):
         return member_losses.sum() + self._weight_decay_loss(), member_losses
 
     def _warming_up(self) -> bool:
+        if self.moment_correction is not None:  # patience counts after the warm start, in both stages
+            return self._stage == "regression" and self.gradient_steps_done < self.warm_start_steps
         first = self.gradient_steps_done < self.warm_start_steps
         return first or self._fit_steps < self.refit_warm_steps
 
-    def _holdout_residuals(self, holdout: TensorDict) -> th.Tensor:
-        """(E, chunks, chunk_size, ds + 1) standardised held-out residuals of every member."""
-        predictions = self._mean(holdout["inputs"]).view(self.ensemble_size, *holdout["targets"].shape)
+    def _holdout_residuals(self, holdout: TensorDict, regression: bool = False) -> th.Tensor:
+        """(E, chunks, chunk_size, ds + 1) standardised held-out residuals of every member's h (``regression``: of g)."""
+        mean = self._regression_mean if regression else self._mean
+        predictions = mean(holdout["inputs"]).view(self.ensemble_size, *holdout["targets"].shape)
         return holdout["targets"] - predictions
 
     def _holdout_loss(self, holdout: TensorDict) -> th.Tensor:
+        if self._stage == "regression":  # g's squared error, as the naive model is judged
+            return (self._holdout_residuals(holdout, regression=True) ** 2).mean(dim=(1, 2, 3))
         residuals = self._holdout_residuals(holdout)
         loss = residuals.new_zeros(residuals.shape[0])
         if self.moment_weight > 0:
