@@ -421,10 +421,10 @@ def test_moment_correction_fits_the_regression_then_a_linear_correction_by_the_m
         regression_error = (
             holdout["targets"] - model._regression_mean(holdout["inputs"]).view(model.ensemble_size, *holdout["targets"].shape)
         ) ** 2
-        th.testing.assert_close(model._holdout_loss(holdout), regression_error.mean(dim=(1, 2, 3)))
+        th.testing.assert_close(model._holdout_loss(holdout), regression_error.sum(dim=3).mean(dim=(1, 2)))
     model.optimizer.zero_grad()
     loss, member_losses = model._training_loss(train, rows)  # after the warm start: g's squared error, whatever its loss
-    th.testing.assert_close(member_losses, ((targets - model._regression_mean(inputs)) ** 2).mean(dim=(1, 2)))
+    th.testing.assert_close(member_losses, ((targets - model._regression_mean(inputs)) ** 2).sum(dim=2).mean(dim=1))
     loss.backward()
     assert correction.weight.grad is None
     model._stage = None

@@ -157,7 +157,8 @@ class BridgeWorldModel(WorldModel):
     :param moment_correction: None: the moment loss trains the whole network h. "linear": h(s, a, w) = g(s, a, w) +
         δ(s, a, w), where g is the (s, a, w) regression network and δ a linear map of the same standardised inputs per
         member (:class:`CorrectedBridge`, zero at the start), and every fit has two stages on one held-out split: g by
-        the warm-start loss for the model's first ``warm_start_steps`` and the squared error after them (early stopping
+        the warm-start loss for the model's first ``warm_start_steps`` and the squared error summed over the outputs after
+        them (the loss of ``regression_weight`` 1; early stopping
         on g's held-out squared error, patience not counted during the warm start), then δ alone by the moment loss on
         the residual y − g − δ (early stopping on the held-out U-statistic of h), each stage with the fit's caps. The
         regression learns how y depends on s from every row; the kernel moments, a weak learner of that dependence in
@@ -458,7 +459,9 @@ class BridgeWorldModel(WorldModel):
             residuals = targets - regression - self.network.correction(inputs)
         else:
             residuals = targets - self._regression_mean(inputs)
-        if warming_up:
+        if warming_up and corrected:  # summed over the outputs, as regression_weight's term (and the MMR loss) are
+            member_losses = (residuals**2).sum(dim=2).mean(dim=1)
+        elif warming_up:
             member_losses = (residuals**2).mean(dim=(1, 2))  # the warm start: the (s, a, w) regression
         else:
             member_losses = residuals.new_zeros(residuals.shape[0])
@@ -484,8 +487,8 @@ class BridgeWorldModel(WorldModel):
         return holdout["targets"] - predictions
 
     def _holdout_loss(self, holdout: TensorDict) -> th.Tensor:
-        if self._stage == "regression":  # g's squared error, as the naive model is judged
-            return (self._holdout_residuals(holdout, regression=True) ** 2).mean(dim=(1, 2, 3))
+        if self._stage == "regression":  # g's squared error
+            return (self._holdout_residuals(holdout, regression=True) ** 2).sum(dim=3).mean(dim=(1, 2))
         residuals = self._holdout_residuals(holdout)
         loss = residuals.new_zeros(residuals.shape[0])
         if self.moment_weight > 0:
