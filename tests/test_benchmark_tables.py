@@ -16,6 +16,9 @@ def _load_script(name: str):
     return module
 
 
+FIT_SECONDS = {"naive": 10.0, "dpc": 15.0}  # x (seed + 1)
+
+
 def _sweep_folder(path: Path, env_kwargs: dict, errors: dict[str, list[float]]) -> Path:
     """A model-error sweep folder with one done cell per seed; errors: model -> MSE per seed (10k rows, horizon 1)."""
     (path / "rows").mkdir(parents=True)
@@ -30,7 +33,15 @@ def _sweep_folder(path: Path, env_kwargs: dict, errors: dict[str, list[float]]) 
     (path / "grid.json").write_text(json.dumps({"command": f"sweep {path.name}", "cells": cells}))
     for seed, cell in enumerate(cells):
         rows = [
-            {**labels, "model": model, "n_steps": 10_000, "horizon": 1, "seed": seed, "mse": values[seed]}
+            {
+                **labels,
+                "model": model,
+                "n_steps": 10_000,
+                "horizon": 1,
+                "seed": seed,
+                "mse": values[seed],
+                "fit_seconds": FIT_SECONDS.get(model, 1.0) * (seed + 1),
+            }
             for model, values in errors.items()
         ]
         row = {"cell": cell["cell_id"], "kind": "model_error", "status": "done", "rows": rows}
@@ -51,10 +62,11 @@ def test_proxy_noise_table_takes_the_oracle_from_the_oracle_folder(tmp_path: Pat
     oracle = _sweep_folder(tmp_path / "oracle" / "Hopper_0.3", kwargs, {"oracle": [0.5, 0.5]})
     own = script.table([main]).splitlines()[-1].split(" | ")
     replaced = script.table([main], [[oracle]]).splitlines()[-1].split(" | ")
-    # columns: task, σ, horizon, seeds, naive, adjusted, dpc, oracle, DPC/adjusted, diff, DPC/naive, share
+    # columns: task, σ, horizon, seeds, naive, adjusted, dpc, oracle, DPC/adjusted, diff, DPC/naive, share, fit s
     assert own[7] == "9.000" and replaced[7] == "0.500"
     assert replaced[4:7] == own[4:7] == ["2.000", "1.500", "1.200"]
-    assert replaced[-1] == "0.53 |"  # (2.0 - 1.2) / (2.0 - 0.5)
+    assert replaced[11] == "0.53"  # (2.0 - 1.2) / (2.0 - 0.5)
+    assert replaced[12] == "22 / 15 |"  # medians of 15, 30 and of 10, 20
     assert replaced[8] == "0.80 (2/2)"
 
 
@@ -77,4 +89,18 @@ def test_proxy_noise_table_replaces_groups_in_order(tmp_path: Path) -> None:
     line = script.table([main], [[oracle], [dpc]]).splitlines()[-1].split(" | ")
     assert line[6:8] == ["1.400", "0.500"]  # dpc from the dpc folder, the oracle from the oracle folder
     assert line[8] == "0.93 (1/2)"  # 1.4 / 1.5; seed 1 only below adjusted
-    assert line[-1] == "0.40 |"  # (2.0 - 1.4) / (2.0 - 0.5)
+    assert line[11] == "0.40"  # (2.0 - 1.4) / (2.0 - 0.5)
+
+
+def test_proxy_noise_table_compares_the_dpc_with_another_bridges_rows(tmp_path: Path) -> None:
+    script = _load_script("proxy_noise_table")
+    kwargs = {"proxy_noise": 0.3}
+    main = _main_folder(tmp_path, kwargs)
+    other = _sweep_folder(tmp_path / "other" / "Hopper_0.3", kwargs, {"dpc": [1.5, 1.2]})
+    line = script.table([main], compare_dpc=[other]).splitlines()[-1].split(" | ")
+    assert line[13:] == ["1.350", "-0.150 ± 0.350 (1/2)", "22 |"]  # dpc 1.0 / 1.4 against 1.5 / 1.2
+    fewer = _sweep_folder(tmp_path / "fewer" / "Hopper_0.3", kwargs, {"dpc": [1.5]})
+    with pytest.raises(ValueError, match="not measured on the seeds"):
+        script.table([main], compare_dpc=[fewer])
+    with pytest.raises(ValueError, match="one folder per folder"):
+        script.table([main, main], compare_dpc=[other])

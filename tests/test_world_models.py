@@ -439,6 +439,78 @@ def test_moment_correction_fits_the_regression_then_a_linear_correction_by_the_m
         tiny_model("bridge", moment_correction="linear", refit_warm_steps=5)
 
 
+def test_closed_form_correction_minimises_the_training_statistic_and_keeps_the_held_out_best(
+    tiny_data: Transitions, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from sb3_dpc.world_models import bridge as bridge_module
+    from sb3_dpc.world_models.kernels import mmr_loss
+
+    # one kernel block of all training rows, bandwidths on all of them, no ridge: the solution is the exact minimiser
+    # of the U-statistic of y - g - δ over the training rows, whatever order the solver drew
+    monkeypatch.setattr(bridge_module, "MEDIAN_HEURISTIC_ROWS", 10_000)
+    monkeypatch.setattr(bridge_module, "CORRECTION_RIDGES", (0.0,))
+    model = tiny_model(
+        "bridge", moment_correction="linear", correction_solver="closed_form", correction_kernel_rows=10_000, batch_size=64
+    )
+    start = model._generator.get_state()
+    stats = model.fit(tiny_data, max_epochs=3)
+    assert stats["gradient_steps"] == stats["regression_epochs"] * (480 // 64)  # the correction takes no gradient steps
+    assert stats["corrected_members"] >= 1 and stats["correction_ridge"] == 0.0
+    assert 0 < stats["correction_seconds"] < stats["fit_seconds"]
+    model._generator.set_state(start)  # the fit's split
+    train, holdout = model._prepare_fit(tiny_data, *model._split_rows(tiny_data.n_transitions))
+    kernel = model._kernel(train["instruments"])
+    correction = model.network.correction
+    corrected = correction.weight.flatten(1).abs().sum(dim=1) > 0
+    assert int(corrected.sum()) == stats["corrected_members"]
+
+    def statistic_gradient() -> th.Tensor:
+        correction.zero_grad()
+        mmr_loss(train["targets"] - model._mean(train["inputs"]), kernel, "U").sum().backward()
+        return th.cat([correction.weight.grad.flatten(1), correction.bias.grad.flatten(1)], dim=1).norm(dim=1)
+
+    at_solution = statistic_gradient()
+    with th.no_grad():
+        solved = {"weight": correction.weight.clone(), "bias": correction.bias.clone()}
+        held_out = model._holdout_loss(holdout)
+        correction.weight.zero_()
+        correction.bias.zero_()
+        uncorrected = model._holdout_loss(holdout)
+    at_zero = statistic_gradient()
+    assert (at_solution[corrected] < 1e-3 * at_zero[corrected]).all()  # stationary: the quadratic's minimum
+    assert (held_out[corrected] < uncorrected[corrected]).all()  # kept because it beat δ = 0 on held-out rows
+    with th.no_grad():
+        correction.weight.copy_(solved["weight"])
+        correction.bias.copy_(solved["bias"])
+    model._stage = None
+    model.save(tmp_path / "closed_form.pt")
+    loaded = WorldModel.load(tmp_path / "closed_form.pt")
+    assert loaded.correction_solver == "closed_form" and loaded.correction_kernel_rows == 10_000
+    obs, action = tiny_data.obs[:7], tiny_data.action[:7]
+    for before, after in zip(model.predict(obs, action), loaded.predict(obs, action), strict=True):
+        np.testing.assert_allclose(before, after)
+
+
+def test_closed_form_correction_with_blocks_ridges_and_bootstrap(tiny_data: Transitions) -> None:
+    def fitted(**kwargs: object) -> WorldModel:
+        model = tiny_model("bridge", moment_correction="linear", correction_solver="closed_form", batch_size=64, **kwargs)
+        return model, model.fit(tiny_data, max_epochs=2)
+
+    (blocks, stats), (whole, _) = fitted(correction_kernel_rows=100), fitted()
+    assert stats["epochs"] == stats["regression_epochs"] == 2
+    # the same g (same seed and split); four blocks of 120 rows instead of one of 480 give another δ
+    th.testing.assert_close(blocks.network.base.layers[0].weight, whole.network.base.layers[0].weight)
+    assert not th.allclose(blocks.network.correction.weight, whole.network.correction.weight)
+    bootstrapped, _ = fitted(bootstrap=True)
+    assert not th.allclose(bootstrapped.network.correction.weight, whole.network.correction.weight)
+    with pytest.raises(ValueError, match=r"correction_solver must be one of \('gradient', 'closed_form'\)"):
+        tiny_model("bridge", moment_correction="linear", correction_solver="exact")
+    with pytest.raises(ValueError, match="correction_solver='closed_form' needs a moment_correction"):
+        tiny_model("bridge", correction_solver="closed_form")
+    with pytest.raises(ValueError, match="correction_kernel_rows must be"):
+        tiny_model("bridge", moment_correction="linear", correction_solver="closed_form", correction_kernel_rows=1)
+
+
 def test_nll_warm_start_fits_a_variance_head_then_the_moment_loss_on_the_mean(tiny_data: Transitions) -> None:
     from sb3_dpc.world_models.kernels import mmr_loss
     from sb3_dpc.world_models.naive import GaussianEnsemble

@@ -319,6 +319,12 @@ class WorldModel(ABC):
     def _n_holdout(self, n: int) -> int:
         return max(min(int(n * self.holdout_ratio), self.max_holdout), 2)
 
+    def _split_rows(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """A random split of ``n`` rows into (training rows, held-out rows), drawn from the model's generator."""
+        n_holdout = self._n_holdout(n)
+        permutation = th.randperm(n, generator=self._generator).numpy()
+        return permutation[n_holdout:], permutation[:n_holdout]
+
     def min_fit_transitions(self) -> int:
         """The fewest transitions :meth:`fit` accepts: at least 2 held out and 2 for training."""
         n = 4
@@ -356,8 +362,8 @@ class WorldModel(ABC):
         n_train = n - n_holdout
         if n < (minimum := self.min_fit_transitions()):
             raise ValueError(f"need at least {minimum} transitions to fit (2 held out, 2 for training), got {n}")
-        permutation = th.randperm(n, generator=self._generator).numpy()
-        train, holdout = self._prepare_fit(data, permutation[n_holdout:], permutation[:n_holdout])
+        train_rows, holdout_rows = self._split_rows(n)
+        train, holdout = self._prepare_fit(data, train_rows, holdout_rows)
         batch_size = min(self.batch_size, n_train)
         if max_rows is not None:
             row_steps = -(-max_rows // batch_size)

@@ -1,5 +1,6 @@
 """The deconfounded world model: proximal bridge functions fitted with the kernel MMR loss (seed §3.2)."""
 
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -23,6 +24,13 @@ WARM_START_LOSSES = ("mse", "nll")
 
 #: what the moment loss trains: the whole network (None), or a linear correction on top of the regression network
 MOMENT_CORRECTIONS = (None, "linear")
+
+#: how a linear correction is fitted: minibatch gradient steps on the moment loss, or the loss's exact minimiser
+CORRECTION_SOLVERS = ("gradient", "closed_form")
+
+#: ridge coefficients the closed-form correction chooses from by the held-out U-statistic, relative to the mean diagonal
+#: of the correction's weight block of the moment matrix (scale-free; besides them δ = 0 is a candidate)
+CORRECTION_RIDGES = (0.0, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0)
 
 
 class CorrectedBridge(nn.Module):
@@ -164,7 +172,18 @@ class BridgeWorldModel(WorldModel):
         regression learns how y depends on s from every row; the kernel moments, a weak learner of that dependence in
         high dimensions, fit only the low-dimensional correction that takes the regression on a noisy proxy to a
         bridge. Needs ``regression_weight`` 0 and ``refit_warm_steps`` 0; ``moment_weight`` 0 leaves the regression
-        alone (the ablation). Measured: ``results/model_error/bridge_variants/README.md`` (v10)
+        alone (the ablation); ``correction_solver`` picks how δ is fitted. Measured:
+        ``results/model_error/bridge_variants/README.md`` (v10, v11)
+    :param correction_solver: how the correction stage fits δ: "gradient" (minibatch steps on the moment loss, early
+        stopping, the fit's caps) or "closed_form": δ is linear in its parameters, so the U- (or V-) statistic of
+        y − g − δ summed over kernel blocks of ``correction_kernel_rows`` random training rows is a quadratic in them,
+        minimised exactly by one linear solve per ridge coefficient of :data:`CORRECTION_RIDGES` (on the weights, not
+        the bias); each member keeps the candidate with the lowest held-out U-statistic of h, δ = 0 among them. The
+        blocks are the minibatches of one epoch, 4x larger by default, and the solve costs a few matrix products over
+        the training rows instead of a second round of gradient steps. Measured:
+        ``results/model_error/bridge_variants/README.md`` (v11)
+    :param correction_kernel_rows: rows per kernel block of the closed-form correction (its cost is linear in the
+        training rows and in this)
     :param holdout_ratio: held-out fraction
     :param max_holdout: cap on held-out rows
     :param patience: epochs without improvement before stopping
@@ -204,6 +223,8 @@ class BridgeWorldModel(WorldModel):
         reset_optimizer_on_phase_change: bool = False,
         moment_learning_rate: float | None = None,
         moment_correction: str | None = None,
+        correction_solver: str = "gradient",
+        correction_kernel_rows: int = 2048,
         holdout_ratio: float = 0.2,
         max_holdout: int = 5000,
         patience: int = 5,
@@ -283,6 +304,13 @@ class BridgeWorldModel(WorldModel):
                 f"regression_weight=0 and refit_warm_steps=0, got {regression_weight!r} and {refit_warm_steps!r}"
             )
         self.moment_correction = moment_correction
+        if correction_solver not in CORRECTION_SOLVERS:
+            raise ValueError(f"correction_solver must be one of {CORRECTION_SOLVERS}, got {correction_solver!r}")
+        if correction_solver != "gradient" and moment_correction is None:
+            raise ValueError(f"correction_solver={correction_solver!r} needs a moment_correction (got None)")
+        check_number("correction_kernel_rows", correction_kernel_rows, 2, integer=True)
+        self.correction_solver = correction_solver
+        self.correction_kernel_rows = correction_kernel_rows
         self._stage: str | None = None  # "regression" / "correction" while a corrected bridge fits
         self._warm_phase: bool | None = None  # the phase of the last gradient step (None: none yet)
         self.gradient_steps_done = 0
@@ -342,18 +370,30 @@ class BridgeWorldModel(WorldModel):
                 f"got {data.proxy_w.shape} and {data.proxy_z.shape}"
             )
 
-    def _kernel(self, instruments: th.Tensor) -> th.Tensor:
+    def _kernel_blocks(self, instruments: th.Tensor) -> tuple[th.Tensor, list[th.Tensor]]:
+        """The action block and the RBF blocks (s, a, z), or (s, z) with a discrete action, of standardised instruments."""
+        obs, action, proxy_z = instruments.split([self.obs_dim, self.action_dim, self.proxy_z_dim], dim=-1)
+        return action, [obs, proxy_z] if self.discrete_action else [obs, action, proxy_z]
+
+    def _bandwidths(self, instruments: th.Tensor) -> list[th.Tensor]:
+        """
+        Per RBF block, ``bandwidth_multiplier`` x the median heuristic on the first ``MEDIAN_HEURISTIC_ROWS`` rows of the
+        first batch of ``instruments`` (..., n, ds + da + dz).
+        """
+        first_rows = (slice(0, 1),) * (instruments.ndim - 2) + (slice(0, MEDIAN_HEURISTIC_ROWS),)
+        _, blocks = self._kernel_blocks(instruments)
+        return [self.bandwidth_multiplier * median_bandwidth(block[first_rows]).flatten()[0] for block in blocks]
+
+    def _kernel(self, instruments: th.Tensor, bandwidths: list[th.Tensor] | None = None) -> th.Tensor:
         """
         Product RBF kernel on the standardised instrument blocks (s, a, z) (DESIGN.md §4).
 
         :param instruments: (..., n, ds + da + dz), rows in random order
-        :return: (..., n, n); the bandwidth of each block is ``bandwidth_multiplier`` x the median
-            heuristic on the first ``MEDIAN_HEURISTIC_ROWS`` rows of the first batch, shared by the batch
+        :param bandwidths: per block (default: :meth:`_bandwidths` of ``instruments``, shared by the batch)
+        :return: (..., n, n)
         """
-        obs, action, proxy_z = instruments.split([self.obs_dim, self.action_dim, self.proxy_z_dim], dim=-1)
-        blocks = [obs, proxy_z] if self.discrete_action else [obs, action, proxy_z]
-        first_rows = (slice(0, 1),) * (instruments.ndim - 2) + (slice(0, MEDIAN_HEURISTIC_ROWS),)
-        bandwidths = [self.bandwidth_multiplier * median_bandwidth(block[first_rows]).flatten()[0] for block in blocks]
+        action, blocks = self._kernel_blocks(instruments)
+        bandwidths = self._bandwidths(instruments) if bandwidths is None else bandwidths
         kernel = product_rbf_kernel(blocks, bandwidths=bandwidths)
         if self.discrete_action:
             kernel = kernel * (action[..., :, None, :] == action[..., None, :, :]).all(dim=-1)
@@ -371,7 +411,8 @@ class BridgeWorldModel(WorldModel):
         generator is replayed): the regression g with the warm-start loss, early stopping on g's held-out squared
         error, then the correction δ with the moment loss, early stopping on the held-out U-statistic of h = g + δ;
         each stage has the call's caps. The returned ``epochs``, ``gradient_steps`` and ``fit_seconds`` are the sums
-        of both, ``regression_holdout_loss`` / ``regression_epochs`` are the first stage's; the rest is the second's.
+        of both, ``regression_holdout_loss`` / ``regression_epochs`` are the first stage's, ``correction_seconds`` the
+        second's time; the rest is the second's.
         """
         if self.moment_correction is None:
             return super().fit(data, max_epochs, max_gradient_steps, max_rows)
@@ -387,7 +428,10 @@ class BridgeWorldModel(WorldModel):
                 }
             self._generator.set_state(generator_state)  # the same split, so δ is judged on rows g never saw
             self._stage = "correction"
-            correction = super().fit(data, max_epochs, max_gradient_steps, max_rows)
+            if self.correction_solver == "closed_form":
+                correction = self._solve_correction(data)
+            else:
+                correction = super().fit(data, max_epochs, max_gradient_steps, max_rows)
         finally:
             self._stage = None
         summed = {key: regression[key] + correction[key] for key in ("epochs", "gradient_steps", "fit_seconds")}
@@ -396,6 +440,100 @@ class BridgeWorldModel(WorldModel):
             **summed,
             "regression_holdout_loss": regression["holdout_loss"],
             "regression_epochs": regression["epochs"],
+            "correction_seconds": correction["fit_seconds"],
+        }
+
+    @th.no_grad()
+    def _solve_correction(self, data: Transitions) -> dict[str, float]:
+        """
+        The closed-form correction stage (``correction_solver="closed_form"``), on the split of the regression stage.
+
+        With x = [standardised (s, a, w), 1], e = y − g(x) (E members, each output a column) and δ(x) = x B, the
+        training statistic of y − g − δ summed over kernel blocks of random training rows is, per member,
+        tr((E − XB)ᵀ K̃ (E − XB)), K̃ the block-diagonal kernel (its diagonal removed for the U-statistic; with
+        ``bootstrap`` rows weighted by their multiplicity): a quadratic in B, minimised with the ridge λ ||W||² by
+        (XᵀK̃X + λ D) B = XᵀK̃E, D the identity on the weights and 0 on the bias. Each member keeps, among δ = 0 and the
+        solutions for :data:`CORRECTION_RIDGES`, the one with the lowest held-out U-statistic of h; a ridge whose matrix
+        is not positive definite (the U-statistic's can be indefinite) is skipped.
+
+        :return: the keys of :meth:`WorldModel.fit` (no epochs, no gradient steps), ``corrected_members`` (members
+            with δ ≠ 0) and ``correction_ridge`` (the median relative ridge of those, NaN if none)
+        """
+        start = time.perf_counter()
+        train_rows, holdout_rows = self._split_rows(data.n_transitions)
+        train, holdout = self._prepare_fit(data, train_rows, holdout_rows)
+        inputs, instruments = train["inputs"], train["instruments"]
+        n, device = inputs.shape[0], inputs.device
+        features = th.cat([inputs, inputs.new_ones(n, 1)], dim=1)  # (n, p)
+        residuals = train["targets"] - self._regression_mean(inputs)  # (E, n, out)
+        if self.bootstrap:  # the multiplicities of a resample per member, as the gradient solver's rows
+            draws = th.randint(n, (self.ensemble_size, n), generator=self._generator)
+            weights = th.zeros(self.ensemble_size, n).scatter_add_(1, draws, th.ones(self.ensemble_size, n)).to(device)
+        else:
+            weights = inputs.new_ones(1, n)
+        n_blocks = max(1, n // self.correction_kernel_rows)
+        block = n // n_blocks
+        order = th.randperm(n, generator=self._generator)[: n_blocks * block].to(device)
+        bandwidths = self._bandwidths(instruments[order])
+        n_features = features.shape[1]
+        gram = features.new_zeros(weights.shape[0], n_features, n_features, dtype=th.float64)
+        cross = features.new_zeros(self.ensemble_size, n_features, self.output_dim, dtype=th.float64)
+        quad = features.new_zeros(self.ensemble_size, dtype=th.float64)
+        for first in range(0, n_blocks * block, block):
+            rows = order[first : first + block]
+            kernel = self._kernel(instruments[rows], bandwidths)
+            if self.statistic == "U":
+                kernel.fill_diagonal_(0.0)
+            row_weights = weights[:, rows, None]
+            weighted_features = row_weights * features[rows]  # (W, c, p)
+            weighted_residuals = row_weights * residuals[:, rows]  # (E, c, out)
+            kernel_residuals = kernel @ weighted_residuals
+            gram += (weighted_features.transpose(1, 2) @ (kernel @ weighted_features)).double()
+            cross += (weighted_features.transpose(1, 2) @ kernel_residuals).double()
+            quad += (weighted_residuals * kernel_residuals).sum(dim=(1, 2)).double()
+        pairs = n_blocks * (block * (block - 1) if self.statistic == "U" else block * block)
+        gram, cross, quad = gram / pairs, cross / pairs, quad / pairs
+        penalty = th.ones(n_features, dtype=th.float64, device=device)
+        penalty[-1] = 0.0  # the bias is not penalised
+        scale = gram[:, :-1, :-1].diagonal(dim1=1, dim2=2).mean(dim=1)  # (W,)
+
+        base = self._holdout_residuals(holdout, regression=True)  # (E, chunks, chunk_size, out), g held
+        holdout_features = th.cat([holdout["inputs"], holdout["inputs"].new_ones(holdout["inputs"].shape[0], 1)], dim=1)
+
+        def holdout_statistic(solution: th.Tensor) -> th.Tensor:
+            correction = (holdout_features @ solution.float()).view_as(base)
+            return self.moment_weight * mmr_loss(base - correction, holdout["kernels"], "U").mean(dim=1)
+
+        best = th.zeros_like(cross)
+        best_loss = holdout_statistic(best)
+        best_ridge = th.full_like(best_loss, float("nan"))
+        for ridge in CORRECTION_RIDGES:
+            matrix = gram + ridge * scale[:, None, None] * th.diag(penalty)
+            cholesky, info = th.linalg.cholesky_ex(matrix)
+            solution = th.cholesky_solve(cross, cholesky)  # (E, p, out), W broadcast to E
+            loss = holdout_statistic(solution)
+            better = (info == 0) & (loss < best_loss)
+            best = th.where(better[:, None, None], solution, best)
+            best_loss = th.where(better, loss, best_loss)
+            best_ridge = th.where(better, th.full_like(best_ridge, ridge), best_ridge)
+        correction = self.network.correction
+        correction.weight.copy_(best[:, :-1].float())
+        correction.bias.copy_(best[:, -1:].float())
+        train_statistic = quad - 2 * (best * cross).sum(dim=(1, 2)) + (best * (gram @ best)).sum(dim=(1, 2))
+        self.elites = best_loss.argsort()[: self.n_elites].sort().values
+        self._finish_fit(holdout)
+        corrected = ~best_ridge.isnan()
+        return {
+            "train_loss": (self.moment_weight * train_statistic).mean().item(),
+            "holdout_loss": best_loss[self.elites].mean().item(),
+            "fit_seconds": time.perf_counter() - start,
+            "epochs": 0.0,
+            "gradient_steps": 0.0,
+            "n_train": float(n),
+            "n_holdout": float(len(holdout_rows)),
+            "updated_members": float(corrected.sum()),
+            "corrected_members": float(corrected.sum()),
+            "correction_ridge": best_ridge[corrected].median().item() if bool(corrected.any()) else float("nan"),
         }
 
     def _prepare_fit(
