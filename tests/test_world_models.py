@@ -446,7 +446,8 @@ def test_closed_form_correction_minimises_the_training_statistic_and_keeps_the_h
     from sb3_dpc.world_models.kernels import mmr_loss
 
     # one kernel block of all training rows, bandwidths on all of them, no ridge: the solution is the exact minimiser
-    # of the U-statistic of y - g - δ over the training rows, whatever order the solver drew
+    # of the training statistic (the default U-statistic) of y - g - δ over the training rows, whatever order the
+    # solver drew
     monkeypatch.setattr(bridge_module, "MEDIAN_HEURISTIC_ROWS", 10_000)
     monkeypatch.setattr(bridge_module, "CORRECTION_RIDGES", (0.0,))
     model = tiny_model(
@@ -470,15 +471,20 @@ def test_closed_form_correction_minimises_the_training_statistic_and_keeps_the_h
         return th.cat([correction.weight.grad.flatten(1), correction.bias.grad.flatten(1)], dim=1).norm(dim=1)
 
     at_solution = statistic_gradient()
+    def held_out_statistic() -> th.Tensor:  # the choice's criterion: the V-statistic, which cannot go negative
+        return mmr_loss(model._holdout_residuals(holdout), holdout["kernels"], "V").mean(dim=1)
+
     with th.no_grad():
         solved = {"weight": correction.weight.clone(), "bias": correction.bias.clone()}
-        held_out = model._holdout_loss(holdout)
+        held_out = held_out_statistic()
         correction.weight.zero_()
         correction.bias.zero_()
-        uncorrected = model._holdout_loss(holdout)
+        uncorrected = held_out_statistic()
     at_zero = statistic_gradient()
     assert (at_solution[corrected] < 1e-3 * at_zero[corrected]).all()  # stationary: the quadratic's minimum
     assert (held_out[corrected] < uncorrected[corrected]).all()  # kept because it beat δ = 0 on held-out rows
+    assert (held_out[~corrected] == uncorrected[~corrected]).all()
+    assert stats["holdout_loss"] == pytest.approx(held_out[model.elites].mean().item(), rel=1e-5)
     with th.no_grad():
         correction.weight.copy_(solved["weight"])
         correction.bias.copy_(solved["bias"])

@@ -175,12 +175,12 @@ class BridgeWorldModel(WorldModel):
         alone (the ablation); ``correction_solver`` picks how δ is fitted. Measured:
         ``results/model_error/bridge_variants/README.md`` (v10, v11)
     :param correction_solver: how the correction stage fits δ: "gradient" (minibatch steps on the moment loss, early
-        stopping, the fit's caps) or "closed_form": δ is linear in its parameters, so the U- (or V-) statistic of
+        stopping, the fit's caps) or "closed_form": δ is linear in its parameters, so the training statistic of
         y − g − δ summed over kernel blocks of ``correction_kernel_rows`` random training rows is a quadratic in them,
         minimised exactly by one linear solve per ridge coefficient of :data:`CORRECTION_RIDGES` (on the weights, not
-        the bias); each member keeps the candidate with the lowest held-out U-statistic of h, δ = 0 among them. The
-        blocks are the minibatches of one epoch, 4x larger by default, and the solve costs a few matrix products over
-        the training rows instead of a second round of gradient steps. Measured:
+        the bias); each member keeps the candidate with the lowest held-out V-statistic of h, δ = 0 among them (the
+        V-statistic, not the U-statistic, which chose a blown-up correction, see :meth:`_solve_correction`). The blocks are the minibatches of one epoch, 4x larger by default, and the solve
+        costs a few matrix products over the training rows instead of a second round of gradient steps. Measured:
         ``results/model_error/bridge_variants/README.md`` (v11)
     :param correction_kernel_rows: rows per kernel block of the closed-form correction (its cost is linear in the
         training rows and in this)
@@ -449,15 +449,21 @@ class BridgeWorldModel(WorldModel):
         The closed-form correction stage (``correction_solver="closed_form"``), on the split of the regression stage.
 
         With x = [standardised (s, a, w), 1], e = y − g(x) (E members, each output a column) and δ(x) = x B, the
-        training statistic of y − g − δ summed over kernel blocks of random training rows is, per member,
+        training statistic (``statistic``) of y − g − δ summed over kernel blocks of random training rows is, per member,
         tr((E − XB)ᵀ K̃ (E − XB)), K̃ the block-diagonal kernel (its diagonal removed for the U-statistic; with
         ``bootstrap`` rows weighted by their multiplicity): a quadratic in B, minimised with the ridge λ ||W||² by
-        (XᵀK̃X + λ D) B = XᵀK̃E, D the identity on the weights and 0 on the bias. Each member keeps, among δ = 0 and the
-        solutions for :data:`CORRECTION_RIDGES`, the one with the lowest held-out U-statistic of h; a ridge whose matrix
-        is not positive definite (the U-statistic's can be indefinite) is skipped.
+        (XᵀK̃X + λ D) B = XᵀK̃E, D the identity on the weights and 0 on the bias (a ridge whose matrix is not positive
+        definite, which the U-statistic's can be, is skipped). Each member keeps, among δ = 0 and the solutions for
+        :data:`CORRECTION_RIDGES`, the one with the lowest held-out V-statistic of h (which also ranks the elites). The
+        choice is made by the V-statistic, a sum of squares (seed eq. 9), because the U-statistic can be negative: along
+        a direction of (s, a, w) the instruments barely see, a near-singular solve gives a large correction whose
+        held-out U-statistic is negative too, and selecting by it kept one (HalfCheetah, proxy noise 1.0, seed 0,
+        ``batch_size`` 256: held-out U-statistic −0.036 against g's 0.002, correction weights of norm 7–13 in
+        standardised units, 1-step error 14.6 against g's 2.6; with the V-statistic's choice 2.54).
 
-        :return: the keys of :meth:`WorldModel.fit` (no epochs, no gradient steps), ``corrected_members`` (members
-            with δ ≠ 0) and ``correction_ridge`` (the median relative ridge of those, NaN if none)
+        :return: the keys of :meth:`WorldModel.fit` (no epochs, no gradient steps; ``train_loss`` the training statistic,
+            ``holdout_loss`` the elites' held-out V-statistic), ``corrected_members`` (members with δ ≠ 0) and ``correction_ridge`` (the median relative ridge
+            of those, NaN if none)
         """
         start = time.perf_counter()
         train_rows, holdout_rows = self._split_rows(data.n_transitions)
@@ -502,14 +508,14 @@ class BridgeWorldModel(WorldModel):
 
         def holdout_statistic(solution: th.Tensor) -> th.Tensor:
             correction = (holdout_features @ solution.float()).view_as(base)
-            return self.moment_weight * mmr_loss(base - correction, holdout["kernels"], "U").mean(dim=1)
+            return self.moment_weight * mmr_loss(base - correction, holdout["kernels"], "V").mean(dim=1)
 
         best = th.zeros_like(cross)
         best_loss = holdout_statistic(best)
         best_ridge = th.full_like(best_loss, float("nan"))
         for ridge in CORRECTION_RIDGES:
             matrix = gram + ridge * scale[:, None, None] * th.diag(penalty)
-            cholesky, info = th.linalg.cholesky_ex(matrix)
+            cholesky, info = th.linalg.cholesky_ex(matrix)  # PSD; singular only with constant or collinear inputs
             solution = th.cholesky_solve(cross, cholesky)  # (E, p, out), W broadcast to E
             loss = holdout_statistic(solution)
             better = (info == 0) & (loss < best_loss)
