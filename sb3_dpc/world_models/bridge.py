@@ -179,8 +179,9 @@ class BridgeWorldModel(WorldModel):
         y − g − δ summed over kernel blocks of ``correction_kernel_rows`` random training rows is a quadratic in them,
         minimised exactly by one linear solve per ridge coefficient of :data:`CORRECTION_RIDGES` (on the weights, not
         the bias); each member keeps the candidate with the lowest held-out V-statistic of h, δ = 0 among them (the
-        V-statistic, not the U-statistic, which chose a blown-up correction, see :meth:`_solve_correction`). The blocks are the minibatches of one epoch, 4x larger by default, and the solve
-        costs a few matrix products over the training rows instead of a second round of gradient steps. Measured:
+        V-statistic, not the U-statistic, which chose a blown-up correction, see :meth:`_solve_correction`). The blocks
+        are the minibatches of one epoch, 4x larger by default, and the solve costs a few matrix products over the
+        training rows instead of a second round of gradient steps. Measured:
         ``results/model_error/bridge_variants/README.md`` (v11)
     :param correction_kernel_rows: rows per kernel block of the closed-form correction (its cost is linear in the
         training rows and in this)
@@ -462,8 +463,8 @@ class BridgeWorldModel(WorldModel):
         standardised units, 1-step error 14.6 against g's 2.6; with the V-statistic's choice 2.54).
 
         :return: the keys of :meth:`WorldModel.fit` (no epochs, no gradient steps; ``train_loss`` the training statistic,
-            ``holdout_loss`` the elites' held-out V-statistic), ``corrected_members`` (members with δ ≠ 0) and ``correction_ridge`` (the median relative ridge
-            of those, NaN if none)
+            ``holdout_loss`` the elites' held-out V-statistic), ``corrected_members`` (members with δ ≠ 0) and
+            ``correction_ridge`` (the median relative ridge of those, NaN if none)
         """
         start = time.perf_counter()
         train_rows, holdout_rows = self._split_rows(data.n_transitions)
