@@ -471,6 +471,7 @@ def test_closed_form_correction_minimises_the_training_statistic_and_keeps_the_h
         return th.cat([correction.weight.grad.flatten(1), correction.bias.grad.flatten(1)], dim=1).norm(dim=1)
 
     at_solution = statistic_gradient()
+
     def held_out_statistic() -> th.Tensor:  # the choice's criterion: the V-statistic, which cannot go negative
         return mmr_loss(model._holdout_residuals(holdout), holdout["kernels"], "V").mean(dim=1)
 
