@@ -28,7 +28,7 @@ MOMENT_CORRECTIONS = (None, "linear")
 #: how a linear correction is fitted: minibatch gradient steps on the moment loss, or the loss's exact minimiser
 CORRECTION_SOLVERS = ("gradient", "closed_form")
 
-#: ridge coefficients the closed-form correction chooses from by the held-out U-statistic, relative to the mean diagonal
+#: ridge coefficients the closed-form correction chooses from by the held-out V-statistic, relative to the mean diagonal
 #: of the correction's weight block of the moment matrix (scale-free; besides them δ = 0 is a candidate)
 CORRECTION_RIDGES = (0.0, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0)
 
@@ -516,7 +516,7 @@ class BridgeWorldModel(WorldModel):
         best_ridge = th.full_like(best_loss, float("nan"))
         for ridge in CORRECTION_RIDGES:
             matrix = gram + ridge * scale[:, None, None] * th.diag(penalty)
-            cholesky, info = th.linalg.cholesky_ex(matrix)  # PSD; singular only with constant or collinear inputs
+            cholesky, info = th.linalg.cholesky_ex(matrix)  # info != 0: not positive definite, skipped
             solution = th.cholesky_solve(cross, cholesky)  # (E, p, out), W broadcast to E
             loss = holdout_statistic(solution)
             better = (info == 0) & (loss < best_loss)
