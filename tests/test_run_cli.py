@@ -99,20 +99,22 @@ def test_run_each_algo_end_to_end(env: str, algo: str, tmp_path, capsys) -> None
     assert float(shown[-1].split()[2]) == pytest.approx(mean, abs=0.01)  # deterministic: the same deployed return
 
 
-def test_sac_dpc_trains_with_the_corrected_bridge(tmp_path) -> None:
+@pytest.mark.parametrize("solver", ["gradient", "closed_form"])
+def test_sac_dpc_trains_with_the_corrected_bridge(tmp_path, solver: str) -> None:
     from sb3_dpc.world_models.bridge import CorrectedBridge
 
     th.set_num_threads(1)
     corrected = (
         "world_model_kwargs:{ensemble_size: 2, n_elites: 1, hidden_sizes: [16, 16], weight_decays: [0, 0, 0], "
-        "warm_start_loss: nll, warm_start_steps: 4, moment_correction: linear, refit_warm_steps: 0}"
+        "warm_start_loss: nll, warm_start_steps: 4, moment_correction: linear, refit_warm_steps: 0, "
+        f"correction_solver: {solver}}}"
     )
     argv = _argv("Linear", "sac-dpc", tmp_path)
     argv[argv.index(TINY_MODEL_BASED[3])] = corrected
     assert run.main(argv) == 0
     (folder,) = (tmp_path / "logs" / "sac-dpc").iterdir()
     agent, _ = run.load_run(folder, device="cpu")
-    assert isinstance(agent.world_model.network, CorrectedBridge)
+    assert isinstance(agent.world_model.network, CorrectedBridge) and agent.world_model.correction_solver == solver
     assert agent.world_model.network.correction.weight.abs().sum() > 0  # the moment stage ran in the loop's fits
     assert agent.world_model.gradient_steps_done > 4  # past the NLL warm start
 
