@@ -32,13 +32,14 @@ from sb3_dpc.utils import atomic_write_text
 MODELS = ("naive", "adjusted", "dpc", "oracle")
 
 
-def load_folder(
-    folder: Path, replace_from: list[Path] = (), key: str = "mse"
-) -> tuple[dict[str, object], dict[tuple[str, int], dict[int, float]]]:
+Values = dict[tuple[str, int], dict[int, float]]  # (model, horizon) -> seed -> value
+
+
+def load_folder(folder: Path, replace_from: list[Path] = ()) -> tuple[dict[str, object], Values, Values]:
     """
-    The folder's environment kwargs and its errors: (model, horizon) -> seed -> the rows' ``key`` (raw MSE, or
-    ``fit_seconds``); the rows of the models each sweep in ``replace_from`` measured come from there, in order (the
-    report's ``--replace-from``: the same benchmark required).
+    The folder's environment kwargs, its errors and its fit seconds, each (model, horizon) -> seed -> the rows' raw
+    MSE / ``fit_seconds``; the rows of the models each sweep in ``replace_from`` measured come from there, in order
+    (the report's ``--replace-from``: the same benchmark required).
     """
     rows = check_sweep_rows(folder)
     for row in rows:
@@ -46,10 +47,12 @@ def load_folder(
             raise ValueError(f"{folder}: cell {row['cell']} is not finished (status {row.get('status')!r})")
     env_kwargs = read_grid(folder)["cells"][0]["spec"]["env_kwargs"]
     model_rows, _, _ = model_error_rows(folder, rows, replace_from)
-    errors: dict[tuple[str, int], dict[int, float]] = defaultdict(dict)
+    errors: Values = defaultdict(dict)
+    seconds: Values = defaultdict(dict)
     for row in model_rows:
-        errors[(row["model"], row["horizon"])][row["seed"]] = row[key]
-    return env_kwargs, errors
+        errors[(row["model"], row["horizon"])][row["seed"]] = row["mse"]
+        seconds[(row["model"], row["horizon"])][row["seed"]] = row["fit_seconds"]
+    return env_kwargs, errors, seconds
 
 
 def _paired(values: dict[int, float], others: dict[int, float], seeds: list[int]) -> str:
@@ -76,11 +79,9 @@ def table(folders: list[Path], replace_from: list[list[Path]] = (), compare_dpc:
     lines = [header, "|---" * header.count(" | ") + "|---|"]
     for index, folder in enumerate(folders):
         replacing = [group[index] for group in replace_from]
-        env_kwargs, errors = load_folder(folder, replacing)
-        _, seconds = load_folder(folder, replacing, key="fit_seconds")
+        env_kwargs, errors, seconds = load_folder(folder, replacing)
         if compare_dpc:
-            _, compared = load_folder(compare_dpc[index])
-            _, compared_seconds = load_folder(compare_dpc[index], key="fit_seconds")
+            _, compared, compared_seconds = load_folder(compare_dpc[index])
         task = folder.name.rsplit("_", 1)[0]
         for horizon in sorted({h for _, h in errors}):
             per_model = {model: errors.get((model, horizon), {}) for model in MODELS}

@@ -33,6 +33,11 @@ CORRECTION_SOLVERS = ("gradient", "closed_form")
 CORRECTION_RIDGES = (0.0, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0)
 
 
+def _with_bias(x: th.Tensor) -> th.Tensor:
+    """[x, 1]: the features of a linear map with a bias, (n, d + 1)."""
+    return th.cat([x, x.new_ones(x.shape[0], 1)], dim=1)
+
+
 class CorrectedBridge(nn.Module):
     """
     h(x) = g(x) + δ(x): a regression network g (an ensemble MLP, or a Gaussian ensemble whose mean is used) and, per
@@ -471,7 +476,7 @@ class BridgeWorldModel(WorldModel):
         train, holdout = self._prepare_fit(data, train_rows, holdout_rows)
         inputs, instruments = train["inputs"], train["instruments"]
         n, device = inputs.shape[0], inputs.device
-        features = th.cat([inputs, inputs.new_ones(n, 1)], dim=1)  # (n, p)
+        features = _with_bias(inputs)  # (n, p)
         residuals = train["targets"] - self._regression_mean(inputs)  # (E, n, out)
         if self.bootstrap:  # the multiplicities of a resample per member, as the gradient solver's rows
             draws = th.randint(n, (self.ensemble_size, n), generator=self._generator)
@@ -505,7 +510,7 @@ class BridgeWorldModel(WorldModel):
         scale = gram[:, :-1, :-1].diagonal(dim1=1, dim2=2).mean(dim=1)  # (W,)
 
         base = self._holdout_residuals(holdout, regression=True)  # (E, chunks, chunk_size, out), g held
-        holdout_features = th.cat([holdout["inputs"], holdout["inputs"].new_ones(holdout["inputs"].shape[0], 1)], dim=1)
+        holdout_features = _with_bias(holdout["inputs"])
 
         def holdout_statistic(solution: th.Tensor) -> th.Tensor:
             correction = (holdout_features @ solution.float()).view_as(base)
