@@ -518,6 +518,39 @@ def test_closed_form_correction_with_blocks_ridges_and_bootstrap(tiny_data: Tran
         tiny_model("bridge", moment_correction="linear", correction_solver="closed_form", correction_kernel_rows=1)
 
 
+@pytest.mark.parametrize("warm_start_loss", ["mse", "nll"])
+def test_warm_start_patience_lets_the_regression_stage_stop_inside_the_warm_start(
+    tiny_data: Transitions, warm_start_loss: str
+) -> None:
+    def regression_epochs(**kwargs: object) -> tuple[WorldModel, dict[str, float]]:
+        # no epoch counts as an improvement, so the stage stops as soon as patience counts (480 rows: 7 steps an epoch)
+        model = tiny_model(
+            "bridge",
+            moment_correction="linear",
+            correction_solver="closed_form",
+            warm_start_loss=warm_start_loss,
+            warm_start_steps=50,
+            batch_size=64,
+            patience=1,
+            improvement_threshold=10.0,
+            max_epochs=None,
+            **kwargs,
+        )
+        return model, model.fit(tiny_data)
+
+    paused_model, paused = regression_epochs()
+    counted_model, counted = regression_epochs(warm_start_patience=True)
+    assert paused["regression_epochs"] == 8  # patience counts from the end of the 8th epoch (56 >= 50 steps)
+    assert counted["regression_epochs"] == 1 and counted["gradient_steps"] == 7
+    assert counted_model.gradient_steps_done == 7  # the rest of the warm start is left to the next fit
+    assert "corrected_members" in counted and "corrected_members" in paused  # the correction stage ran in both
+    assert counted_model.warm_start_patience and not paused_model.warm_start_patience
+    with pytest.raises(ValueError, match="warm_start_patience=True needs a moment_correction"):
+        tiny_model("bridge", warm_start_patience=True)
+    with pytest.raises(ValueError, match="warm_start_patience must be True or False, got 'yes'"):
+        tiny_model("bridge", moment_correction="linear", warm_start_patience="yes")
+
+
 def test_nll_warm_start_fits_a_variance_head_then_the_moment_loss_on_the_mean(tiny_data: Transitions) -> None:
     from sb3_dpc.world_models.kernels import mmr_loss
     from sb3_dpc.world_models.naive import GaussianEnsemble

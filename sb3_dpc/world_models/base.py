@@ -280,8 +280,8 @@ class WorldModel(ABC):
     def _holdout_loss(self, holdout: TensorDict) -> th.Tensor:
         """(E,) held-out loss of every member (lower is better), under ``th.no_grad``."""
 
-    def _warming_up(self) -> bool:
-        """True while the fit is in a warm-start phase, during which patience does not count (default: never)."""
+    def _patience_paused(self) -> bool:
+        """True while patience does not count, e.g. during a warm start (default: never)."""
         return False
 
     def _finish_fit(self, holdout: TensorDict) -> None:  # noqa: B027 (an optional hook)
@@ -403,7 +403,7 @@ class WorldModel(ABC):
                 updated |= improved
                 for param, saved in zip(self.network.parameters(), snapshot, strict=True):
                     saved[improved] = param.detach()[improved]
-            epochs_since_improvement = 0 if bool(improved.any()) or self._warming_up() else epochs_since_improvement + 1
+            epochs_since_improvement = 0 if bool(improved.any()) or self._patience_paused() else epochs_since_improvement + 1
             if epochs_since_improvement >= self.patience:
                 break
             if max_gradient_steps is not None and gradient_steps >= max_gradient_steps:

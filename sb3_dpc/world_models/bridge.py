@@ -135,6 +135,11 @@ class BridgeWorldModel(WorldModel):
         0.022 where W pins down U (default 0.027, adjusted 0.037) and 0.056 with proxy noise 0.5, the adjusted model's
         0.059 (default 0.031): every fit stopped by patience right after the warm start (epoch 81 = 500 steps +
         patience 10), keeping the warm start's held-out snapshot
+    :param warm_start_patience: with a ``moment_correction``, patience also counts during the warm start, so the
+        regression stage stops as the naive model's fit does where the held-out loss stops improving within the first
+        ``warm_start_steps`` (few rows: the naive model's fit is then a few epochs, and the uncounted warm start a floor
+        on the bridge's fit time); the correction is fitted on that regression. False: patience counts after the warm
+        start only
     :param refit_warm_steps: gradient steps at the start of every fit after the first warm start is over that minimise
         the warm-start loss again before the moment loss (0: none). In the SB3 loop each fit sees new states of the
         changing policy, and the moment loss, with its kernel over (s, a, z), is a weak learner of how y depends on s:
@@ -223,6 +228,7 @@ class BridgeWorldModel(WorldModel):
         discrete_action: bool = False,
         warm_start_steps: int = 500,
         warm_start_loss: str = "mse",
+        warm_start_patience: bool = False,
         refit_warm_steps: int = 0,
         regression_weight: float = 0.0,
         moment_weight: float = 1.0,
@@ -274,6 +280,13 @@ class BridgeWorldModel(WorldModel):
             raise ValueError(f"warm_start_loss must be one of {WARM_START_LOSSES}, got {warm_start_loss!r}")
         if warm_start_loss == "nll" and warm_start_steps == 0:
             raise ValueError('warm_start_loss="nll" needs warm_start_steps >= 1 (without a warm start it trains nothing)')
+        if not isinstance(warm_start_patience, (bool, np.bool_)):
+            raise ValueError(f"warm_start_patience must be True or False, got {warm_start_patience!r}")
+        if warm_start_patience and moment_correction is None:
+            raise ValueError(
+                "warm_start_patience=True needs a moment_correction (without one, a fit stopped during the warm start "
+                "would never train the moment loss)"
+            )
         check_number("refit_warm_steps", refit_warm_steps, 0, integer=True)
         check_number("regression_weight", regression_weight, 0.0)
         check_number("moment_weight", moment_weight, 0.0)
@@ -294,6 +307,7 @@ class BridgeWorldModel(WorldModel):
         self.discrete_action = discrete_action
         self.warm_start_steps = warm_start_steps
         self.warm_start_loss = warm_start_loss
+        self.warm_start_patience = bool(warm_start_patience)
         self.refit_warm_steps = refit_warm_steps
         self._fit_steps = 0  # gradient steps of the current fit
         self.regression_weight = regression_weight
@@ -625,10 +639,14 @@ class BridgeWorldModel(WorldModel):
         return member_losses.sum() + self._weight_decay_loss(), member_losses
 
     def _warming_up(self) -> bool:
-        if self.moment_correction is not None:  # patience counts after the warm start, in both stages
+        """True while the warm-start loss trains (``refit_warm_steps`` included)."""
+        if self.moment_correction is not None:
             return self._stage == "regression" and self.gradient_steps_done < self.warm_start_steps
         first = self.gradient_steps_done < self.warm_start_steps
         return first or self._fit_steps < self.refit_warm_steps
+
+    def _patience_paused(self) -> bool:
+        return self._warming_up() and not self.warm_start_patience
 
     def _holdout_residuals(self, holdout: TensorDict, regression: bool = False) -> th.Tensor:
         """(E, chunks, chunk_size, ds + 1) standardised held-out residuals of every member's h (``regression``: of g)."""
