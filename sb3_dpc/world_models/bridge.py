@@ -118,8 +118,8 @@ class BridgeWorldModel(WorldModel):
         the delta 1{a = a'} instead of an RBF, whose median bandwidth on two values is 0 or the whole gap
     :param warm_start_steps: the model's first gradient steps (counted over all its fits) minimise the squared
         error of h(s, a, w) against y, the (s, a, w) regression, before the moment loss takes over (patience does not
-        count during them, unless ``warm_start_patience``). That regression is itself a bridge when W pins down U, and a start from which the moment
-        loss only corrects what W misses. The default 500 beat 0 (and matched 1000) on HalfCheetah, Hopper and the
+        count during them, unless ``warm_start_patience``). That regression is itself a bridge when W pins down U, and a
+        start from which the moment loss only corrects what W misses. The default 500 beat 0 (and matched 1000) on HalfCheetah, Hopper and the
         analytic env at proxy noise 0.05 and 0.5, for the state and the reward (``results/model_error/warm_start.md``);
         it hurts where W is a weak proxy and the budget is short (the RHC estimator turns it off, see
         :class:`~sb3_dpc.ope.estimators.dpc.DPCEstimator`)
@@ -176,12 +176,11 @@ class BridgeWorldModel(WorldModel):
         δ(s, a, w), where g is the (s, a, w) regression network and δ a linear map of the same standardised inputs per
         member (:class:`CorrectedBridge`, zero at the start), and every fit has two stages on one held-out split: g by
         the warm-start loss for the model's first ``warm_start_steps`` and the squared error summed over the outputs after
-        them (the loss of ``regression_weight`` 1; early stopping
-        on g's held-out squared error, patience not counted during the warm start unless ``warm_start_patience``), then δ alone by the moment loss on
-        the residual y − g − δ (early stopping on the held-out U-statistic of h), each stage with the fit's caps. The
-        regression learns how y depends on s from every row; the kernel moments, a weak learner of that dependence in
-        high dimensions, fit only the low-dimensional correction that takes the regression on a noisy proxy to a
-        bridge. Needs ``regression_weight`` 0 and ``refit_warm_steps`` 0; ``moment_weight`` 0 leaves the regression
+        them (the loss of ``regression_weight`` 1; early stopping on g's held-out squared error, patience not counted
+        during the warm start unless ``warm_start_patience``), then δ alone by the moment loss on the residual y − g − δ
+        (early stopping on the held-out U-statistic of h), each stage with the fit's caps. The regression learns how y
+        depends on s from every row; the kernel moments, a weak learner of that dependence in high dimensions, fit only
+        the low-dimensional correction that takes the regression on a noisy proxy to a bridge. Needs ``regression_weight`` 0 and ``refit_warm_steps`` 0; ``moment_weight`` 0 leaves the regression
         alone (the ablation); ``correction_solver`` picks how δ is fitted. Measured:
         ``results/model_error/bridge_variants/README.md`` (v10, v11)
     :param correction_solver: how the correction stage fits δ: "gradient" (minibatch steps on the moment loss, early
