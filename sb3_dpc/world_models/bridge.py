@@ -119,8 +119,9 @@ class BridgeWorldModel(WorldModel):
     :param warm_start_steps: the model's first gradient steps (counted over all its fits) minimise the squared
         error of h(s, a, w) against y, the (s, a, w) regression, before the moment loss takes over (patience does not
         count during them, unless ``warm_start_patience``). That regression is itself a bridge when W pins down U, and a
-        start from which the moment loss only corrects what W misses. The default 500 beat 0 (and matched 1000) on HalfCheetah, Hopper and the
-        analytic env at proxy noise 0.05 and 0.5, for the state and the reward (``results/model_error/warm_start.md``);
+        start from which the moment loss only corrects what W misses. The default 500 beat 0 (and matched 1000) on
+        HalfCheetah, Hopper and the analytic env at proxy noise 0.05 and 0.5, for the state and the reward
+        (``results/model_error/warm_start.md``);
         it hurts where W is a weak proxy and the budget is short (the RHC estimator turns it off, see
         :class:`~sb3_dpc.ope.estimators.dpc.DPCEstimator`)
     :param warm_start_loss: "mse": the warm start minimises the squared error of h; "nll": the network also has a
@@ -180,8 +181,9 @@ class BridgeWorldModel(WorldModel):
         during the warm start unless ``warm_start_patience``), then δ alone by the moment loss on the residual y − g − δ
         (early stopping on the held-out U-statistic of h), each stage with the fit's caps. The regression learns how y
         depends on s from every row; the kernel moments, a weak learner of that dependence in high dimensions, fit only
-        the low-dimensional correction that takes the regression on a noisy proxy to a bridge. Needs ``regression_weight`` 0 and ``refit_warm_steps`` 0; ``moment_weight`` 0 leaves the regression
-        alone (the ablation); ``correction_solver`` picks how δ is fitted. Measured:
+        the low-dimensional correction that takes the regression on a noisy proxy to a bridge. Needs
+        ``regression_weight`` 0 and ``refit_warm_steps`` 0; ``moment_weight`` 0 leaves the regression alone (the
+        ablation); ``correction_solver`` picks how δ is fitted. Measured:
         ``results/model_error/bridge_variants/README.md`` (v10, v11)
     :param correction_solver: how the correction stage fits δ: "gradient" (minibatch steps on the moment loss, early
         stopping, the fit's caps) or "closed_form": δ is linear in its parameters, so the training statistic of
