@@ -77,6 +77,12 @@ def check_number(
     raise ValueError(f"{name} must be {allowed}{what}, got {value!r}")
 
 
+def check_flag(name: str, value: object) -> None:
+    """Raise a ValueError unless ``value`` is a bool (numpy's included), not a truthy stand-in such as "no" or 1."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be True or False, got {value!r}")
+
+
 def parse_key_values(pairs: Sequence[str] | None, flag: str = "--kwargs") -> dict[str, Any]:
     """
     Parse ``["a:1", "b:[64, 64]", "c:paper"]`` into ``{"a": 1, "b": [64, 64], "c": "paper"}``.

@@ -10,7 +10,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sb3_dpc.utils import is_int, is_number
+from sb3_dpc.utils import check_flag, is_int, is_number
 
 CONFOUNDING_STRUCTURES: tuple[str, ...] = ("paper", "complex", "exclusion_violation", "completeness_violation", "none")
 _HERMITE_NODES, _HERMITE_WEIGHTS = np.polynomial.hermite_e.hermegauss(80)  # E[f(U)], U ~ N(0, 1)
@@ -93,8 +93,7 @@ class ConfoundingProcess:
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         if proxy_noise is not None and (not is_number(proxy_noise) or not np.isfinite(proxy_noise) or proxy_noise < 0):
             raise ValueError(f"proxy_noise must be a finite number >= 0 or None (the seed's values), got {proxy_noise!r}")
-        if not isinstance(independent_reflex, (bool, np.bool_)):
-            raise ValueError(f"independent_reflex must be True or False, got {independent_reflex!r}")
+        check_flag("independent_reflex", independent_reflex)
         self.structure = structure
         self.independent_reflex = bool(independent_reflex)
         self.action_dim = int(action_dim)

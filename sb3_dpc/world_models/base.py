@@ -15,7 +15,7 @@ import torch as th
 from stable_baselines3.common.utils import get_device
 from torch import nn
 
-from sb3_dpc.utils import check_number, is_int, is_number, is_sequence
+from sb3_dpc.utils import check_flag, check_number, is_int, is_number, is_sequence
 from sb3_dpc.world_models.layers import Normalizer
 
 WorldModelT = TypeVar("WorldModelT", bound="WorldModel")
@@ -208,8 +208,7 @@ class WorldModel(ABC):
             is_number(decay) and math.isfinite(decay) and decay >= 0 for decay in weight_decays
         ):
             raise ValueError(f"weight_decays must be a list of finite numbers >= 0, got {weight_decays!r}")
-        if not isinstance(bootstrap, (bool, np.bool_)):
-            raise ValueError(f"bootstrap must be True or False, got {bootstrap!r}")
+        check_flag("bootstrap", bootstrap)
         if seed is not None and not (is_int(seed) and seed >= 0):
             raise ValueError(f"seed must be an integer >= 0 or None, got {seed!r}")
         self.obs_dim = obs_dim

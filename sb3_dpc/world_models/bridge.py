@@ -8,7 +8,7 @@ import numpy as np
 import torch as th
 from torch import nn
 
-from sb3_dpc.utils import check_number
+from sb3_dpc.utils import check_flag, check_number
 from sb3_dpc.world_models.base import TensorDict, Transitions, WorldModel
 from sb3_dpc.world_models.kernels import STATISTICS, Statistic, median_bandwidth, mmr_loss, product_rbf_kernel
 from sb3_dpc.world_models.layers import EnsembleLinear, EnsembleMLP, Normalizer
@@ -121,9 +121,8 @@ class BridgeWorldModel(WorldModel):
         count during them, unless ``warm_start_patience``). That regression is itself a bridge when W pins down U, and a
         start from which the moment loss only corrects what W misses. The default 500 beat 0 (and matched 1000) on
         HalfCheetah, Hopper and the analytic env at proxy noise 0.05 and 0.5, for the state and the reward
-        (``results/model_error/warm_start.md``);
-        it hurts where W is a weak proxy and the budget is short (the RHC estimator turns it off, see
-        :class:`~sb3_dpc.ope.estimators.dpc.DPCEstimator`)
+        (``results/model_error/warm_start.md``); it hurts where W is a weak proxy and the budget is short (the RHC
+        estimator turns it off, see :class:`~sb3_dpc.ope.estimators.dpc.DPCEstimator`)
     :param warm_start_loss: "mse": the warm start minimises the squared error of h; "nll": the network also has a
         log-variance head (MBPO's :class:`~sb3_dpc.world_models.naive.GaussianEnsemble`) and the warm start minimises
         the Gaussian negative log-likelihood, the naive model's learner on (s, a, w), which weights rows by their
@@ -274,15 +273,13 @@ class BridgeWorldModel(WorldModel):
             raise ValueError(f"statistic must be one of {STATISTICS}, got {statistic!r}")
         check_number("bandwidth_multiplier", bandwidth_multiplier, 0.0, open_low=True)
         check_number("n_proxy_samples", n_proxy_samples, 1, integer=True)
-        if not isinstance(discrete_action, (bool, np.bool_)):
-            raise ValueError(f"discrete_action must be True or False, got {discrete_action!r}")
+        check_flag("discrete_action", discrete_action)
         check_number("warm_start_steps", warm_start_steps, 0, integer=True)
         if warm_start_loss not in WARM_START_LOSSES:
             raise ValueError(f"warm_start_loss must be one of {WARM_START_LOSSES}, got {warm_start_loss!r}")
         if warm_start_loss == "nll" and warm_start_steps == 0:
             raise ValueError('warm_start_loss="nll" needs warm_start_steps >= 1 (without a warm start it trains nothing)')
-        if not isinstance(warm_start_patience, (bool, np.bool_)):
-            raise ValueError(f"warm_start_patience must be True or False, got {warm_start_patience!r}")
+        check_flag("warm_start_patience", warm_start_patience)
         if warm_start_patience and moment_correction is None:
             raise ValueError(
                 "warm_start_patience=True needs a moment_correction (without one, a fit stopped during the warm start "
@@ -296,8 +293,7 @@ class BridgeWorldModel(WorldModel):
                 "moment_weight=0 needs regression_weight > 0 or a moment_correction (otherwise nothing is trained after "
                 "the warm start)"
             )
-        if not isinstance(reset_optimizer_on_phase_change, (bool, np.bool_)):
-            raise ValueError(f"reset_optimizer_on_phase_change must be True or False, got {reset_optimizer_on_phase_change!r}")
+        check_flag("reset_optimizer_on_phase_change", reset_optimizer_on_phase_change)
         self.proxy_w_dim = proxy_w_dim
         self.proxy_z_dim = proxy_z_dim
         self.statistic = statistic
