@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sb3_dpc.experiments.report import check_sweep_rows, model_error_rows
+from sb3_dpc.experiments.replace import check_sweep_rows, model_error_rows
 from sb3_dpc.experiments.sweep import read_grid
 from sb3_dpc.utils import atomic_write_text
 

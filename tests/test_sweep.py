@@ -15,6 +15,7 @@ from sb3_dpc.algos import SACDPC
 from sb3_dpc.experiments import aggregate
 from sb3_dpc.experiments.cells import COMPLETE_FILE, Cell, execute_cell, resume_point, run_chain
 from sb3_dpc.experiments.grid import checkpoint_flags, flow_value, model_error_cells, train_cells
+from sb3_dpc.experiments.replace import run_settings
 from sb3_dpc.experiments.report import write_report
 from sb3_dpc.experiments.sweep import GRID_FILE, read_rows, run_sweep
 from sb3_dpc.experiments.sweep_cli import grid_cells, make_parser
@@ -209,13 +210,29 @@ def test_model_error_cell_is_the_benchmark_at_one_seed(tmp_path) -> None:
     assert report.name == "model_error.md" and "| naive | 200 (1) |" in report.read_text()
 
 
-def _synthetic_sweep(folder, finals: dict[str, list[float]]) -> None:
-    """A sweep folder of rows only: one task, each algo's seeds with the given final returns."""
+def _synthetic_sweep(
+    folder,
+    finals: dict[str, list[float]],
+    command: str = "python -m sb3_dpc.sweep train ...",
+    first_seed: int = 0,
+    n_timesteps: str = "200",
+    without_row: tuple[int, ...] = (),
+) -> None:
+    """
+    A sweep folder of rows only: one task, each algo's seeds (from ``first_seed``) with the given final returns, and a
+    cell without a row for each seed in ``without_row``.
+    """
     cells, rows = [], []
     for algo, values in finals.items():
-        for seed, value in enumerate(values):
+        for seed in without_row:
+            labels = {"env": "T", "algo": algo, "seed": seed, "variant": ""}
+            argv = ["--env", "T", "--algo", algo, "-n", n_timesteps, "--seed", str(seed)]
+            cells.append({"cell_id": f"T-{algo}-seed{seed}", "kind": "train", "spec": {"argv": argv}, "labels": labels})
+        for seed, value in enumerate(values, start=first_seed):
             cell_id = f"T-{algo}-seed{seed}"
-            cells.append({"cell_id": cell_id})
+            labels = {"env": "T", "algo": algo, "seed": seed, "variant": ""}
+            argv = ["--env", "T", "--algo", algo, "-n", n_timesteps, "--seed", str(seed)]
+            cells.append({"cell_id": cell_id, "kind": "train", "spec": {"argv": argv}, "labels": labels})
             rows.append({
                 "cell": cell_id, "kind": "train", "env": "T", "algo": algo, "seed": seed, "variant": "", "status": "done",
                 "timesteps": [100, 200], "deployed_return": [value / 2, value], "final_deployed_return": value,
@@ -225,7 +242,7 @@ def _synthetic_sweep(folder, finals: dict[str, list[float]]) -> None:
         {"cell": "T-sac-seed9", "kind": "train", "env": "T", "algo": "sac", "seed": 9, "status": "failed", "error": "E"}
     )
     (folder / "rows").mkdir(parents=True)
-    (folder / GRID_FILE).write_text(json.dumps({"command": "python -m sb3_dpc.sweep train ...", "cells": cells}))
+    (folder / GRID_FILE).write_text(json.dumps({"command": command, "cells": cells}))
     for row in rows:
         (folder / "rows" / f"{row['cell']}.json").write_text(json.dumps(row))
 
@@ -266,6 +283,29 @@ def test_report_replaces_a_models_rows_from_a_later_sweep(tmp_path) -> None:
     _model_error_sweep(tmp_path / "noisy", "sweep dpc noisy", {"dpc": 0.5}, env_kwargs={"proxy_noise": 1.0})
     with pytest.raises(ValueError, match="with another benchmark"):
         write_report(tmp_path / "all", reps=100, replace_from=[tmp_path / "noisy"])
+
+
+def test_report_replaces_an_algorithms_runs_with_those_of_later_sweeps_together(tmp_path) -> None:
+    _synthetic_sweep(tmp_path / "grid", {"sac-dpc": [1.0, 2.0], "sac-mbpo": [0.0, 1.0]}, command="sweep grid")
+    _synthetic_sweep(tmp_path / "s0", {"sac-dpc": [5.0]}, command="sweep seed 0")
+    _synthetic_sweep(tmp_path / "s1", {"sac-dpc": [7.0]}, command="sweep seeds 1 2", first_seed=1, without_row=(2,))
+    paths = write_report(tmp_path / "grid", reps=100, command="report", replace_from=[tmp_path / "s0", tmp_path / "s1"])
+    report = json.loads(next(path for path in paths if path.name == "report.json").read_text())
+    algos = {entry["algo"]: entry for entry in report["groups"][0]["algos"]}
+    assert algos["sac-dpc"]["seeds"] == [0, 1] and algos["sac-dpc"]["mean"] == pytest.approx(6.0)
+    assert algos["sac-mbpo"]["seeds"] == [0, 1] and algos["sac-mbpo"]["mean"] == pytest.approx(0.5)
+    assert report["not_run"] == [f"T-sac-dpc-seed2 (of {tmp_path / 's1'})"]
+    text = next(path for path in paths if path.name == "report.md").read_text()
+    assert "Runs of T sac-dpc from the sweep `sweep seed 0`" in text and "from the sweep `sweep seeds 1 2`" in text
+    # the same cell in two replacement sweeps, and a replacement run at other env steps, are refused
+    with pytest.raises(ValueError, match="T-sac-dpc-seed0 is a cell of both"):
+        write_report(tmp_path / "grid", reps=100, replace_from=[tmp_path / "s0", tmp_path / "s0"])
+    _synthetic_sweep(tmp_path / "longer", {"sac-dpc": [5.0]}, n_timesteps="400")
+    with pytest.raises(ValueError, match=r"ran with .*\('400',\).* not the same experiment"):
+        write_report(tmp_path / "grid", reps=100, replace_from=[tmp_path / "longer"])
+    assert run_settings({"spec": {"argv": ["-n", "5", "--env-kwargs", "a:1", "b:-2", "-params", "x:-1"]}}) == (
+        (), ("5",), ("a:1", "b:-2"),
+    )  # fmt: skip
 
 
 def test_report_checks_every_replacement_sweep_before_it_writes(tmp_path) -> None:

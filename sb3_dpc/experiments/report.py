@@ -11,6 +11,7 @@ averaged over each run with bridge / naive per host, the runs that end early, th
 cells without a row yet),
 ``report.json`` (the same numbers), ``learning_curves.png`` (IQM with 95 % CI bands) and
 ``performance_profiles.png``. Model-error rows: ``model_error.md`` (the tables of ``python -m sb3_dpc.model_error``).
+``--replace-from`` takes some of the rows from other sweeps (:mod:`sb3_dpc.experiments.replace`).
 """
 
 import argparse
@@ -43,7 +44,8 @@ from sb3_dpc.experiments.aggregate import (
     learning_curves,
     performance_profiles,
 )
-from sb3_dpc.experiments.sweep import GRID_FILE, read_grid, read_rows
+from sb3_dpc.experiments.replace import check_sweep_rows, model_error_rows, replacement_kinds, training_rows
+from sb3_dpc.experiments.sweep import read_grid
 from sb3_dpc.model_error import aggregate, markdown_report
 from sb3_dpc.utils import atomic_write_json, atomic_write_text
 
@@ -172,12 +174,15 @@ def markdown(
     commands: list[str],
     reps: int,
     not_run: list[str] | None = None,
+    replacements: Sequence[str] = (),
 ) -> str:
     """
-    ``report.md``: the commands, then per group the IQM table, the probabilities of improvement and the timing; the
-    cells left out, and the grid's cells without a row (``not_run``).
+    ``report.md``: the commands (the sweep's, a line per sweep whose runs replace some of its runs, the report's),
+    then per group the IQM table, the probabilities of improvement and the timing; the cells left out, and the grid's
+    cells without a row (``not_run``).
     """
-    lines = [f"Sweep: `{commands[0]}`", "", f"Report: `{commands[1]}`", ""]
+    lines = [f"Sweep: `{commands[0]}`", ""] + [line for text in replacements for line in (text, "")]
+    lines += [f"Report: `{commands[1]}`", ""]
     lines += [
         f"Final deployed return (kappa = 0, the last evaluation of each run): IQM over seeds [stratified-bootstrap "
         f"95 % CI, {reps} resamples] (rliable). Probability of improvement P(X > Y): the chance that a run of X beats "
@@ -348,100 +353,6 @@ def plot_performance_profiles(groups: list[Group], reps: int, seed: int = 0) -> 
     return fig
 
 
-def finished_model_error_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The per-(model, size, horizon, seed) rows of a sweep's finished model-error cells."""
-    return [cell_row for row in rows if row["kind"] == "model_error" and row["status"] == "done" for cell_row in row["rows"]]
-
-
-def check_sweep_rows(sweep: Path) -> list[dict[str, Any]]:
-    """The sweep's cell rows; a ValueError unless ``sweep`` is a sweep folder with rows."""
-    if not (sweep / GRID_FILE).exists():
-        raise ValueError(f"{sweep} is not a sweep folder (it needs {GRID_FILE}; python -m sb3_dpc.sweep writes one)")
-    rows = read_rows(sweep)
-    if not rows:
-        raise ValueError(f"{sweep} has no rows yet (rows/*.json): run its sweep first")
-    return rows
-
-
-#: what may differ between a sweep and one whose rows replace some of its models' rows
-_REPLACEABLE_SPEC_KEYS = ("models", "model_kwargs", "seeds")
-
-
-def _benchmark_specs(sweep: Path) -> dict[tuple[str, str], dict[str, Any]]:
-    """(task, confounding) -> the benchmark spec of the sweep's model-error cells, less what a replacement may change."""
-    specs = {}
-    for cell in read_grid(sweep)["cells"]:
-        if cell.get("kind") == "model_error":
-            spec = {key: value for key, value in cell["spec"].items() if key not in _REPLACEABLE_SPEC_KEYS}
-            specs[(cell["labels"]["task"], cell["labels"]["confounding"])] = spec
-    return specs
-
-
-def replace_model_rows(
-    base: list[dict[str, Any]], newer: list[dict[str, Any]]
-) -> tuple[list[dict[str, Any]], list[tuple[str, str, str]]]:
-    """
-    Model-error rows of ``base`` with every (task, confounding, model) that ``newer`` has taken from ``newer`` instead
-    (all its sizes, horizons and seeds); returns the rows and the replaced keys.
-
-    :raises ValueError: ``newer`` lacks a (size, horizon, seed) that ``base`` has for that task and confounding, or has
-        one it lacks (the tables would then average the models over different cells)
-    """
-    replaced = sorted({(r["task"], r["confounding"], r["model"]) for r in newer})
-    for task, confounding, model in replaced:
-        have = {(r["n_steps"], r["horizon"], r["seed"]) for r in base if (r["task"], r["confounding"]) == (task, confounding)}
-        got = {
-            (r["n_steps"], r["horizon"], r["seed"])
-            for r in newer
-            if (r["task"], r["confounding"], r["model"]) == (task, confounding, model)
-        }
-        if have and got != have:
-            raise ValueError(
-                f"the rows of {task}/{confounding}/{model} to replace with cover {len(got)} (size, horizon, seed) cells, "
-                f"the sweep's {len(have)}; missing {sorted(have - got)[:3]}, extra {sorted(got - have)[:3]}"
-            )
-    replaced_keys = set(replaced)
-    keep = [r for r in base if (r["task"], r["confounding"], r["model"]) not in replaced_keys]
-    return keep + list(newer), replaced
-
-
-def model_error_rows(
-    sweep: Path, rows: list[dict[str, Any]], replace_from: Sequence[str | Path] = ()
-) -> tuple[list[dict[str, Any]], list[str], list[dict[str, Any]]]:
-    """
-    The finished model-error rows of ``sweep`` (whose rows, :func:`check_sweep_rows`, are ``rows``), with the rows of
-    every sweep in ``replace_from`` replacing those of the same (task, confounding, model), in order; returns the rows,
-    one line per replacement naming its sweep's command, and the replacement sweeps' unfinished cells.
-
-    :raises ValueError: a replacement sweep has no finished model-error rows, measured with another benchmark (only
-        ``_REPLACEABLE_SPEC_KEYS`` may differ), or covers other (size, horizon, seed) cells
-    """
-    model_rows = finished_model_error_rows(rows)
-    replacements, other_failed = [], []
-    specs = _benchmark_specs(sweep) if replace_from else {}
-    for other in map(Path, replace_from):
-        other_rows = check_sweep_rows(other)
-        newer = finished_model_error_rows(other_rows)
-        if not newer:
-            raise ValueError(f"{other} has no finished model-error rows to replace with")
-        for key, spec in _benchmark_specs(other).items():
-            if specs.get(key) != spec:
-                raise ValueError(
-                    f"{other} measured {'/'.join(key)} with another benchmark than {sweep} (env kwargs, sizes, horizons "
-                    f"or protocol differ; only {', '.join(_REPLACEABLE_SPEC_KEYS)} may): not the same cells, its rows "
-                    "cannot replace these"
-                )
-        model_rows, replaced = replace_model_rows(model_rows, newer)
-        other_failed += [
-            {**row, "cell": f"{row['cell']} (of {other})"}
-            for row in other_rows
-            if row["kind"] == "model_error" and row["status"] != "done"
-        ]
-        keys = ", ".join("/".join(key) for key in replaced)
-        replacements.append(f"Rows of {keys} from the sweep `{read_grid(other)['command']}`")
-    return model_rows, replacements, other_failed
-
-
 def write_report(
     sweep: str | Path,
     out: str | Path | None = None,
@@ -473,18 +384,18 @@ def write_report(
     sweep = Path(sweep)
     rows = check_sweep_rows(sweep)
     # every replacement sweep is checked before anything is written
-    model_rows, replacements, other_failed = model_error_rows(sweep, rows, replace_from or [])
+    kinds = [(Path(other), replacement_kinds(Path(other))) for other in replace_from or []]
+    model_rows, replacements, other_failed = model_error_rows(sweep, rows, [o for o, k in kinds if "model_error" in k])
+    rows, run_replacements, not_run = training_rows(sweep, rows, [o for o, k in kinds if "train" in k])
     out = Path(out) if out is not None else sweep / "report"
     out.mkdir(parents=True, exist_ok=True)
     commands = [read_grid(sweep)["command"], command]
     written = []
     groups, left_out = group_rows(rows)
-    have = {row["cell"] for row in rows}
-    cells = read_grid(sweep)["cells"]
-    not_run = [c["cell_id"] for c in cells if c.get("kind", "train") == "train" and c["cell_id"] not in have]
     if groups or left_out or not_run:
         summary = summarise(groups, reps, seed, in_run_from, last_evaluations)
         payload: dict[str, Any] = {"sweep": commands[0], "report": command, "reps": reps, "groups": summary}
+        payload["replaced_from"] = run_replacements
         payload["left_out"] = [{"cell": row["cell"], "why": row["left_out"]} for row in left_out]
         payload["not_run"] = not_run
         if groups:
@@ -494,7 +405,7 @@ def write_report(
             _save(plot_performance_profiles(groups, reps, seed), out / "performance_profiles.png")
             written += [out / "learning_curves.png", out / "performance_profiles.png"]
         atomic_write_json(out / "report.json", payload)
-        atomic_write_text(out / "report.md", markdown(summary, left_out, commands, reps, not_run))
+        atomic_write_text(out / "report.md", markdown(summary, left_out, commands, reps, not_run, run_replacements))
         written += [out / "report.json", out / "report.md"]
     if model_rows:
         aggregates = aggregate(model_rows)
@@ -529,7 +440,8 @@ def main(argv: list[str] | None = None) -> int:
         action="append",
         default=[],
         metavar="SWEEP",
-        help="a model-error sweep whose rows replace the sweep's rows of the same (task, confounding, model); repeatable",
+        help="a sweep whose rows replace the sweep's: model-error rows of the same (task, confounding, model), training "
+        "runs of the same (env, variant, algo), those of every such sweep together; repeatable",
     )
     parser.add_argument(
         "--in-run-from",
