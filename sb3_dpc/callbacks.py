@@ -382,9 +382,10 @@ class DPCDynamicsCallback(BaseCallback):
 
         :param rows: candidate start rows (flat indices of ``real_transitions``; default: all); rows whose transition
             terminated are left out (their next state is no start state)
-        :return: ``kstep_error_1`` and ``kstep_error_<kstep_horizon>`` (the errors at those steps) and, with a
-            ``reference_world_model``, ``reference_kstep_error_1`` and ``reference_kstep_error_<kstep_horizon>`` (on the
-            same truth); {} when no start state is left
+        :return: ``kstep_error_1`` and ``kstep_error_<kstep_horizon>`` (the next-state errors at those steps),
+            ``reward_kstep_error_1`` and ``reward_kstep_error_<kstep_horizon>`` (the reward's, against the interventional
+            reward: the confounded reward channel) and, with a ``reference_world_model``, the same four keys of it
+            with a ``reference_`` prefix (on the same truth); {} when no start state is left
         """
         real = buffer.real_transitions()
         states = buffer.real_next_sim_states()
@@ -414,7 +415,12 @@ class DPCDynamicsCallback(BaseCallback):
         errors = {}
         # one seed per evaluation, the same for both models: their errors are compared on the same sampling draws
         sampling_seed = int(self.kstep_rng.integers(2**31))
+        k = self.kstep_horizon
         for prefix, model in models.items():
-            mse = kstep_error(model, truth, seed=sampling_seed).mse
-            errors |= {f"{prefix}kstep_error_1": float(mse[0]), f"{prefix}kstep_error_{self.kstep_horizon}": float(mse[-1])}
+            error = kstep_error(model, truth, seed=sampling_seed)
+            errors |= {f"{prefix}kstep_error_1": float(error.mse[0]), f"{prefix}kstep_error_{k}": float(error.mse[-1])}
+            errors |= {
+                f"{prefix}reward_kstep_error_1": float(error.reward_mse[0]),
+                f"{prefix}reward_kstep_error_{k}": float(error.reward_mse[-1]),
+            }
         return errors

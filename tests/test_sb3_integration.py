@@ -307,6 +307,8 @@ def test_a_reference_model_is_fitted_beside_and_scored_on_the_same_truth(tmp_pat
         assert len(own.mse) == len(reference.mse) == 5
         assert (entry["kstep_error_1"], entry["kstep_error_5"]) == (own.mse[0], own.mse[-1])
         assert (entry["reference_kstep_error_1"], entry["reference_kstep_error_5"]) == (reference.mse[0], reference.mse[-1])
+        assert (entry["reward_kstep_error_1"], entry["reward_kstep_error_5"]) == (own.reward_mse[0], own.reward_mse[-1])
+        assert entry["reference_reward_kstep_error_5"] == reference.reward_mse[-1]
     agent.save(tmp_path / "agent.zip")  # the reference is saved with the agent, as the world model is
     loaded = SACDPC.load(tmp_path / "agent.zip", device="cpu").reference_world_model
     assert isinstance(loaded, NaiveWorldModel)

@@ -475,16 +475,18 @@ def test_in_run_model_error_table_takes_the_evaluation_nearest_each_step(tmp_pat
         path = tmp_path / "rows" / f"T-sac-dpc-seed{seed}.json"
         row = json.loads(path.read_text())
         row["timing"]["kstep_errors"] = [
-            {"timesteps": step, "model_fitted_at": step - 250, "kstep_error_1": error, "kstep_error_5": 2 * error}
+            {"timesteps": step, "model_fitted_at": step - 250, "reward_kstep_error_1": 3 * error, "kstep_error_5": 2 * error}
+            | {"kstep_error_1": error}
             | ({"reference_kstep_error_1": error / 4} if seed == 0 else {})  # a reference model in seed 0's run
             for step, error in entries
         ]
         path.write_text(json.dumps(row))
     (group,) = aggregate.group_rows(read_rows(tmp_path))[0]
     cells = {(e["algo"], e["step"], e["key"]): e for e in aggregate.in_run_model_errors(group, (1000, 10000, 20000))}
-    keys = ("kstep_error_1", "kstep_error_5", "reference_kstep_error_1")
+    keys = ("kstep_error_1", "kstep_error_5", "reward_kstep_error_1", "reference_kstep_error_1")
     assert set(cells) == {("sac-dpc", step, key) for step in (10000, 20000) for key in keys}
-    assert [e["key"] for e in aggregate.in_run_model_errors(group, (10000,))] == list(keys)  # the reference's last
+    # the state's by horizon, then the reward's, the reference's last, whatever order the run logged them in
+    assert [e["key"] for e in aggregate.in_run_model_errors(group, (10000,))] == list(keys)
     assert cells[("sac-dpc", 10000, "reference_kstep_error_1")]["n_seeds"] == 1
     assert cells[("sac-dpc", 10000, "kstep_error_1")]["mean"] == pytest.approx(0.375)  # 1000: 2250 is too far
     assert cells[("sac-dpc", 10000, "kstep_error_5")]["timesteps"] == [9900, 10250]
@@ -501,7 +503,10 @@ def test_in_run_model_error_table_takes_the_evaluation_nearest_each_step(tmp_pat
     assert means[("sac-dpc", "reference_kstep_error_1")]["n_seeds"] == 1
     assert means[("sac-dpc", "kstep_error_1")]["n_evaluations"] == [2, 2]
     assert aggregate.in_run_error_means(group, 0)[0]["per_seed"] == pytest.approx({0: 9.75 / 3, 1: 12.25 / 3})
-    assert "| sac-dpc | 1.5 ± 1.1 (2) [0.375 / 2.62] | 3 ± 2.2 (2) [0.75 / 5.25] | 0.09375 ± 0 (1) [0.0938] |" in text
+    assert (
+        "| sac-dpc | 1.5 ± 1.1 (2) [0.375 / 2.62] | 3 ± 2.2 (2) [0.75 / 5.25] | 4.5 ± 3.4 (2) [1.12 / 7.88] | "
+        "0.09375 ± 0 (1) [0.0938] |"
+    ) in text
     with pytest.raises(ValueError, match="start must be >= 0"):
         aggregate.in_run_error_means(group, -1)
     with pytest.raises(ValueError, match="--in-run-from must be >= 0"):

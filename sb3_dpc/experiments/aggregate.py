@@ -241,10 +241,14 @@ def in_run_model_errors(group: Group, steps: Sequence[int] = IN_RUN_ERROR_STEPS)
     return out
 
 
+def error_key_order(key: str) -> tuple[bool, bool, int]:
+    """Sort key of the in-run error keys: the run's model before a reference model, the state before the reward, by horizon."""
+    return key.startswith("reference_"), "reward_" in key, int(key.rsplit("_", 1)[1])
+
+
 def _error_keys(series: list[list[dict[str, Any]]]) -> list[str]:
-    """The logged ``*kstep_error_<k>`` keys, by horizon, a reference model's after the run's own."""
-    keys = {key for run in series for entry in run for key in entry if "kstep_error_" in key}
-    return sorted(keys, key=lambda key: (key.startswith("reference_"), int(key.rsplit("_", 1)[1])))
+    """The logged ``*kstep_error_<k>`` keys (state and reward, :func:`error_key_order`)."""
+    return sorted({key for run in series for entry in run for key in entry if "kstep_error_" in key}, key=error_key_order)
 
 
 def in_run_error_means(group: Group, start: int = IN_RUN_MEAN_FROM) -> list[dict[str, Any]]:

@@ -32,6 +32,7 @@ from sb3_dpc.experiments.aggregate import (
     IN_RUN_MEAN_FROM,
     LAST_EVALUATIONS,
     Group,
+    error_key_order,
     final_scores,
     gap_closed,
     group_rows,
@@ -261,7 +262,7 @@ def _improvement_table(pairs: list[dict[str, Any]]) -> list[str]:
 def _in_run_table(errors: list[dict[str, Any]]) -> list[str]:
     """The seed's Table 3 layout: algo x env steps, the held-out k-step errors the runs logged."""
     steps = sorted({e["step"] for e in errors})
-    keys = sorted({e["key"] for e in errors}, key=lambda key: int(key.rsplit("_", 1)[1]))
+    keys = sorted({e["key"] for e in errors}, key=error_key_order)
     cells = {(e["algo"], e["step"], e["key"]): e for e in errors}
     lines = [
         "",
