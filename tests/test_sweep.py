@@ -224,15 +224,13 @@ def _synthetic_sweep(
     """
     cells, rows = [], []
     for algo, values in finals.items():
-        for seed in without_row:
-            labels = {"env": "T", "algo": algo, "seed": seed, "variant": ""}
+        seeds = list(range(first_seed, first_seed + len(values))) + list(without_row)
+        for seed in seeds:
             argv = ["--env", "T", "--algo", algo, "-n", n_timesteps, "--seed", str(seed)]
+            labels = {"env": "T", "algo": algo, "seed": seed, "variant": ""}
             cells.append({"cell_id": f"T-{algo}-seed{seed}", "kind": "train", "spec": {"argv": argv}, "labels": labels})
         for seed, value in enumerate(values, start=first_seed):
             cell_id = f"T-{algo}-seed{seed}"
-            labels = {"env": "T", "algo": algo, "seed": seed, "variant": ""}
-            argv = ["--env", "T", "--algo", algo, "-n", n_timesteps, "--seed", str(seed)]
-            cells.append({"cell_id": cell_id, "kind": "train", "spec": {"argv": argv}, "labels": labels})
             rows.append({
                 "cell": cell_id, "kind": "train", "env": "T", "algo": algo, "seed": seed, "variant": "", "status": "done",
                 "timesteps": [100, 200], "deployed_return": [value / 2, value], "final_deployed_return": value,
