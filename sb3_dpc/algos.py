@@ -21,7 +21,7 @@ from stable_baselines3.common.save_util import load_from_zip_file, recursive_get
 from stable_baselines3.common.type_aliases import MaybeCallback
 
 from sb3_dpc.buffers import ProxyReplayBuffer
-from sb3_dpc.callbacks import DPCDynamicsCallback, check_schedule_sizes
+from sb3_dpc.callbacks import DPCDynamicsCallback, check_fit_on, check_schedule_sizes
 from sb3_dpc.envs.termination import TerminationFn
 from sb3_dpc.rollouts import RolloutStrategy, check_rollout_strategy, check_schedule, make_rollout_strategy
 from sb3_dpc.sac_step import critic_frozen_in_actor_loss
@@ -66,6 +66,11 @@ class SACDPC(SAC):
     :param termination_fn: the task's vectorised termination ``(obs, action, next_obs) -> bool (n,)`` for the model
         rollouts (default: the env's ``termination_fn`` attribute, as sb3_dpc's envs have; an env without one needs it,
         e.g. ``sb3_dpc.envs.termination.never`` for a task whose episodes only end by time-out)
+    :param fit_on: "observed" (the real transitions) or "interventional": the world model is fitted on the real states and
+        the agent's actions with their outcomes under do(a), which the training env, wrapped in
+        :class:`~sb3_dpc.envs.wrappers.InterventionalOutcome`, draws from its oracle (the reference agent
+        ``sac-mbpo-do``: a perfectly deconfounded model's data under this behaviour; not a method of the confounded
+        setting)
     :param kwargs: SAC's arguments (``learning_starts`` is MBPO's warm-up, ``gradient_steps`` its G)
     """
 
@@ -91,6 +96,7 @@ class SACDPC(SAC):
         rollout_strategy: str = "mbpo",
         rollout_kwargs: dict[str, Any] | None = None,
         termination_fn: TerminationFn | None = None,
+        fit_on: str = "observed",
         _init_setup_model: bool = True,
         **kwargs: Any,
     ):
@@ -103,7 +109,12 @@ class SACDPC(SAC):
         if reference_world_model is not None and oracle_env is None:
             raise ValueError("reference_world_model is evaluated against the oracle: pass oracle_env too")
         check_rollout_strategy(rollout_strategy)
-        replay_buffer_kwargs = {**(kwargs.pop("replay_buffer_kwargs", None) or {}), "real_ratio": real_ratio}
+        check_fit_on(fit_on)
+        replay_buffer_kwargs = {
+            **(kwargs.pop("replay_buffer_kwargs", None) or {}),
+            "real_ratio": real_ratio,
+            "interventional_outcomes": fit_on == "interventional",
+        }
         kwargs.pop("replay_buffer_class", None)
         super().__init__(
             policy,
@@ -135,6 +146,7 @@ class SACDPC(SAC):
         self.rollout_kwargs = dict(rollout_kwargs or {})
         self.env_task: str | None = None  # the env's task (MACURA's per-task defaults), saved with the agent
         self.rollout_strategy: RolloutStrategy | None = None
+        self.fit_on = fit_on
         self.termination_fn = termination_fn  # None: the callback reads the env's (and refuses an env without one)
         self.dynamics_callback: DPCDynamicsCallback | None = None
         #: the dynamics callback's schedule when the agent was saved (:meth:`DPCDynamicsCallback.schedule_state`)
@@ -212,6 +224,7 @@ class SACDPC(SAC):
             reference_world_model=self.reference_world_model,
             seed=self._callback_seed(),
             rollout_strategy=self.rollout_strategy,
+            fit_on=self.fit_on,
             verbose=self.verbose,
         )
         state = self.dynamics_state if self.dynamics_callback is None else self.dynamics_callback.schedule_state()
@@ -285,6 +298,7 @@ class AlgoSpec(NamedTuple):
     world_model: str | None  # None: model-free
     train_action_confounding: float | None  # None: the env's own kappa; 0.0: the unconfounded reference
     rollout_strategy: str = "mbpo"  # the host of a model-based agent (unused by model-free ones)
+    fit_on: str = "observed"  # "interventional": the world model sees outcomes under do(a) (InterventionalOutcome)
 
 
 ALGOS: dict[str, AlgoSpec] = {
@@ -292,6 +306,7 @@ ALGOS: dict[str, AlgoSpec] = {
     "sac-mbpo": AlgoSpec(SACDPC, "naive", None),
     "sac-dpc": AlgoSpec(SACDPC, "dpc", None),
     "sac-mbpo-oracle": AlgoSpec(SACDPC, "naive", 0.0),
+    "sac-mbpo-do": AlgoSpec(SACDPC, "naive", None, "mbpo", "interventional"),
     "sac-m2ac": AlgoSpec(SACDPC, "naive", None, "m2ac"),
     "sac-dpc-m2ac": AlgoSpec(SACDPC, "dpc", None, "m2ac"),
     "sac-macura": AlgoSpec(SACDPC, "naive", None, "macura"),

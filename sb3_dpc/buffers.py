@@ -14,6 +14,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
+from sb3_dpc.envs.wrappers import InterventionalOutcome
 from sb3_dpc.world_models.base import Transitions
 
 _INFO_KEYS = ("applied_action", "proxy_w", "proxy_z")
@@ -45,7 +46,11 @@ class ProxyReplayBuffer(ReplayBuffer):
 
     :param real_ratio: share of real rows in a training batch once model data exist (0 = model data only)
     :param store_sim_state: keep ``info["sim_state"]`` (float64) for oracle evaluation from real states
+    :param interventional_outcomes: keep ``info["do_next_obs"]`` and ``info["do_reward"]`` of an env wrapped in
+        :class:`~sb3_dpc.envs.wrappers.InterventionalOutcome` (:meth:`interventional_transitions`, reference agents)
     """
+
+    interventional_outcomes: bool = False  # buffers pickled before the option read as without it
 
     def __init__(
         self,
@@ -58,6 +63,7 @@ class ProxyReplayBuffer(ReplayBuffer):
         handle_timeout_termination: bool = True,
         real_ratio: float = 0.0,
         store_sim_state: bool = True,
+        interventional_outcomes: bool = False,
     ):
         if optimize_memory_usage:
             raise ValueError("ProxyReplayBuffer does not support optimize_memory_usage=True")
@@ -68,6 +74,7 @@ class ProxyReplayBuffer(ReplayBuffer):
         if not 0.0 <= self.real_ratio <= 1.0:
             raise ValueError(f"real_ratio must be in [0, 1], got {real_ratio}")
         self.store_sim_state = store_sim_state
+        self.interventional_outcomes = interventional_outcomes
         # Allocated on the first add(), when the proxy and state sizes are known.
         self.extras: dict[str, np.ndarray] = {}
         self.model_buffer: ReplayBuffer | None = None
@@ -81,11 +88,13 @@ class ProxyReplayBuffer(ReplayBuffer):
 
     def _allocate(self, info: dict[str, Any]) -> None:
         keys = _INFO_KEYS + (("sim_state",) if self.store_sim_state else ())
+        keys += InterventionalOutcome.INFO_KEYS if self.interventional_outcomes else ()
         missing = [key for key in keys if key not in info]
         if missing:
             raise ValueError(
-                f"ProxyReplayBuffer needs {list(keys)} in every info; missing {missing}. "
-                "Use a sb3_dpc confounded env (or store_sim_state=False if only sim_state is missing)."
+                f"ProxyReplayBuffer needs {list(keys)} in every info; missing {missing}. Use a sb3_dpc confounded env "
+                "(or store_sim_state=False if only sim_state is missing; with interventional_outcomes=True, wrapped in "
+                "InterventionalOutcome)."
             )
         for key in keys:
             value = np.asarray(info[key])
@@ -111,6 +120,11 @@ class ProxyReplayBuffer(ReplayBuffer):
         """Env units -> [-1, 1], as ``BasePolicy.scale_action``."""
         low, high = self.action_space.low, self.action_space.high
         return 2.0 * ((action - low) / (high - low)) - 1.0
+
+    def unscale_action(self, scaled_action: np.ndarray) -> np.ndarray:
+        """[-1, 1] -> env units, as ``BasePolicy.unscale_action``."""
+        low, high = self.action_space.low, self.action_space.high
+        return low + 0.5 * (scaled_action + 1.0) * (high - low)
 
     def attach_model_buffer(self, model_buffer: ReplayBuffer) -> None:
         """Serve training batches from ``model_buffer`` too (``real_ratio`` of each batch stays real)."""
@@ -175,6 +189,23 @@ class ProxyReplayBuffer(ReplayBuffer):
             proxy_w=flat(self.extras["proxy_w"]),
             proxy_z=flat(self.extras["proxy_z"]),
             terminated=flat(terminated),
+        )
+
+    def interventional_transitions(self) -> Transitions:
+        """
+        Every stored real row with its outcome under do(A = a_t) in place of the observed one (``interventional_outcomes``):
+        the row's observation, the agent's action a_t (env units) and the wrapper's draw of the next observation and
+        reward at kappa = 0; proxies and terminal flags as :meth:`real_transitions`.
+        """
+        if not self.interventional_outcomes:
+            raise ValueError("this buffer does not store interventional outcomes (interventional_outcomes=False)")
+        real = self.real_transitions()
+        n = self._stored()
+        agent_actions = self.unscale_action(self.actions[:n].reshape(n * self.n_envs, -1)).astype(np.float32)
+        return real._replace(
+            action=agent_actions,
+            next_obs=self.extras["do_next_obs"][:n].reshape(n * self.n_envs, -1),
+            reward=self.extras["do_reward"][:n].reshape(-1),
         )
 
     def real_next_sim_states(self) -> np.ndarray:

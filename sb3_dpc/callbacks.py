@@ -43,6 +43,16 @@ SCHEDULE_SIZES = (
 )
 
 
+FIT_DATA: tuple[str, ...] = ("observed", "interventional")
+
+
+def check_fit_on(fit_on: str) -> str:
+    """Raise a ValueError naming the allowed values unless ``fit_on`` is one of :data:`FIT_DATA`."""
+    if fit_on not in FIT_DATA:
+        raise ValueError(f"fit_on must be one of {list(FIT_DATA)}, got {fit_on!r}")
+    return fit_on
+
+
 def check_schedule_sizes(owner: Any, extra: Sequence[str] = ()) -> None:
     """Raise a ValueError naming what is allowed unless each of ``owner``'s ``SCHEDULE_SIZES`` (and ``extra``) is >= 1."""
     for name in (*SCHEDULE_SIZES, *extra):
@@ -119,6 +129,9 @@ class DPCDynamicsCallback(BaseCallback):
         same ``fit_kwargs`` at every fit, never used for rollouts; each k-step evaluation also scores it on the same
         truth (the same start states and actions), logged as ``model/reference_kstep_error_<k>`` and kept in
         :attr:`kstep_errors` as ``reference_kstep_error_<k>``: two models compared where this policy goes
+    :param fit_on: the data the models are fitted on: "observed" (the real transitions) or "interventional" (the same
+        states and the agent's actions with their outcomes under do(a), from a ``ProxyReplayBuffer`` with
+        ``interventional_outcomes``: the reference agent ``sac-mbpo-do``); rollouts start from the real states either way
     """
 
     def __init__(
@@ -141,8 +154,10 @@ class DPCDynamicsCallback(BaseCallback):
         verbose: int = 0,
         rollout_strategy: RolloutStrategy | None = None,
         reference_world_model: WorldModel | None = None,
+        fit_on: str = "observed",
     ):
         super().__init__(verbose)
+        check_fit_on(fit_on)
         check_number("kstep_mc_samples", kstep_mc_samples, 2, integer=True, what=" (the oracle's mean and its spread)")
         if learning_starts is not None:
             check_number("learning_starts", learning_starts, 0, integer=True, what=" or None (the agent's)")
@@ -151,6 +166,7 @@ class DPCDynamicsCallback(BaseCallback):
             raise ValueError("reference_world_model must be a second model (not world_model itself) and needs oracle_env")
         self.world_model = world_model
         self.reference_world_model = reference_world_model
+        self.fit_on = fit_on
         self.model_train_freq = model_train_freq
         self.rollout_batch_size = rollout_batch_size
         self.rollout_schedule = check_schedule(rollout_schedule)
@@ -224,6 +240,11 @@ class DPCDynamicsCallback(BaseCallback):
         if not isinstance(buffer, ProxyReplayBuffer):
             raise ValueError(
                 f"DPCDynamicsCallback needs the agent's replay buffer to be a ProxyReplayBuffer, got {type(buffer)}"
+            )
+        if self.fit_on == "interventional" and not buffer.interventional_outcomes:
+            raise ValueError(
+                "fit_on='interventional' needs a ProxyReplayBuffer with interventional_outcomes=True (and a training env "
+                "wrapped in InterventionalOutcome)"
             )
         if self.learning_starts is None:
             self.learning_starts = int(self.model.learning_starts)
@@ -321,7 +342,7 @@ class DPCDynamicsCallback(BaseCallback):
             self._last_fit_step = due_steps[-1]
         self._refill = False
         self._model_fitted_step = self.num_timesteps
-        real = buffer.real_transitions()
+        real = buffer.real_transitions() if self.fit_on == "observed" else buffer.interventional_transitions()
         start = time.perf_counter()
         stats = self.world_model.fit(real, **self.fit_kwargs)
         fit_seconds = time.perf_counter() - start

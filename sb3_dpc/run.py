@@ -4,7 +4,8 @@ Train SAC with a (deconfounded) world model on a confounded MuJoCo task, as the 
     python -m sb3_dpc.run --env Hopper --algo sac-dpc
 
 Algorithms: ``sac`` (model-free, on the confounded env), ``sac-mbpo`` (confounded MBPO: the naive model),
-``sac-dpc`` (the bridge world model), ``sac-mbpo-oracle`` (the naive model on kappa = 0 data), and the other hosts
+``sac-dpc`` (the bridge world model), ``sac-mbpo-oracle`` (the naive model on kappa = 0 data), ``sac-mbpo-do`` (the
+naive model on the confounded agent's states and actions with their do() outcomes), and the other hosts
 with the naive or the bridge model: ``sac-m2ac`` / ``sac-dpc-m2ac`` (M2AC's masked rollouts) and ``sac-macura`` /
 ``sac-dpc-macura`` (MACURA's uncertainty-aware rollout lengths). Evaluation is always in the deployment env: the
 same task with kappa = 0. Hyperparameters come from ``zoo_configs/<algo>.yml``

@@ -32,7 +32,7 @@ TINY_MODEL_BASED = [
     "kstep_eval_freq:1",
     "kstep_horizon:2",
 ]
-BASE_ALGOS = ["sac", "sac-mbpo", "sac-dpc", "sac-mbpo-oracle"]
+BASE_ALGOS = ["sac", "sac-mbpo", "sac-dpc", "sac-mbpo-oracle", "sac-mbpo-do"]
 LINEAR = "ConfoundedLinear-v0"
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -25,6 +25,7 @@ from sb3_dpc.algos import SACDPC
 from sb3_dpc.buffers import ProxyReplayBuffer, RetainedReplayBuffer
 from sb3_dpc.callbacks import DPCDynamicsCallback
 from sb3_dpc.envs import LINEAR_ENV_ID
+from sb3_dpc.envs.wrappers import InterventionalOutcome
 from sb3_dpc.rollouts.mbpo import rollout_horizon
 from sb3_dpc.sac_step import critic_frozen_in_actor_loss
 from sb3_dpc.vec_env import ModelVecEnv
@@ -750,3 +751,76 @@ def test_agent_refuses_bad_callback_arguments_when_built(kwargs: dict, message: 
     env = make_vec_env(LINEAR_ENV_ID, n_envs=1, seed=0)
     with pytest.raises(ValueError, match=re.escape(message)):
         SACDPC("MlpPolicy", env, world_model="naive", seed=0, device="cpu", **{**TINY_AGENT, **kwargs})
+
+
+def test_interventional_outcome_is_a_do_draw_and_leaves_the_confounded_trajectory_alone() -> None:
+    plain, wrapped = gym.make(LINEAR_ENV_ID), InterventionalOutcome(gym.make(LINEAR_ENV_ID))
+    obs_plain, _ = plain.reset(seed=3)
+    obs, _ = wrapped.reset(seed=3)
+    inner = wrapped.unwrapped
+    actions = np.random.default_rng(0).uniform(-1, 1, (3000, 2))
+    do_errors, observed_errors = [], []
+    for action in actions:
+        expected, _ = inner.analytic_interventional_mean(obs, action[None])
+        next_plain, reward_plain, *_ = plain.step(action)
+        next_obs, reward, _, _, info = wrapped.step(action)
+        # the wrapper's draws come from its own stream: the confounded trajectory is the unwrapped env's
+        np.testing.assert_array_equal(next_obs, next_plain)
+        assert reward == reward_plain and info["do_next_obs"].dtype == np.float32
+        do_errors.append(info["do_next_obs"] - expected[0])
+        observed_errors.append(next_obs - expected[0])
+        obs = next_obs
+    # the do() draw is centred on the closed-form interventional mean (within 4 standard errors); the observed next
+    # state is not (the reflex moved the executed action off a_t)
+    do_errors, observed_errors = np.array(do_errors), np.array(observed_errors)
+    se = do_errors.std(axis=0) / np.sqrt(len(do_errors))
+    assert np.all(np.abs(do_errors.mean(axis=0)) < 4 * se)
+    assert np.abs((observed_errors * actions[:, :1]).mean()) > 10 * np.abs((do_errors * actions[:, :1]).mean())
+    with pytest.raises(RuntimeError, match="call reset"):
+        InterventionalOutcome(gym.make(LINEAR_ENV_ID)).step(actions[0])
+    with pytest.raises(ValueError, match="needs an env with the oracle methods"):
+        InterventionalOutcome(gym.make("Pendulum-v1"))
+
+
+def test_interventional_transitions_hold_the_agents_actions_and_the_do_outcomes() -> None:
+    vec = make_vec_env(LINEAR_ENV_ID, n_envs=2, seed=0, wrapper_class=InterventionalOutcome)
+    buffer = ProxyReplayBuffer(100, vec.observation_space, vec.action_space, device="cpu", n_envs=2,
+                               interventional_outcomes=True)  # fmt: skip
+    obs, seen = vec.reset(), []
+    for _ in range(20):
+        actions = np.stack([vec.action_space.sample() for _ in range(2)])
+        next_obs, rewards, dones, infos = vec.step(actions)
+        buffer.add(obs, next_obs, buffer.scale_action(actions), rewards, dones, infos)
+        seen.append((actions, infos))
+        obs = next_obs
+    real, do = buffer.real_transitions(), buffer.interventional_transitions()
+    np.testing.assert_array_equal(do.obs, real.obs)
+    np.testing.assert_allclose(do.action, np.concatenate([actions for actions, _ in seen]), atol=1e-6)
+    np.testing.assert_array_equal(do.next_obs, np.stack([info["do_next_obs"] for _, infos in seen for info in infos]))
+    np.testing.assert_allclose(do.reward, [info["do_reward"] for _, infos in seen for info in infos], rtol=1e-6)
+    assert not np.allclose(do.next_obs, real.next_obs)
+    plain, _ = _filled_buffer(1)
+    with pytest.raises(ValueError, match="does not store interventional outcomes"):
+        plain.interventional_transitions()
+    unwrapped = make_vec_env(LINEAR_ENV_ID, n_envs=1, seed=0)
+    agent = SACDPC("MlpPolicy", unwrapped, world_model="naive", fit_on="interventional", seed=0, device="cpu",
+                   **TINY_AGENT)  # fmt: skip
+    with pytest.raises(ValueError, match=r"missing \['do_next_obs', 'do_reward'\].*InterventionalOutcome"):
+        agent.learn(10)
+    with pytest.raises(ValueError, match=r"fit_on must be one of \['observed', 'interventional'\]"):
+        SACDPC("MlpPolicy", unwrapped, world_model="naive", fit_on="oracle", **TINY_AGENT)
+
+
+def test_sac_mbpo_do_fits_its_model_on_the_do_outcomes() -> None:
+    th.set_num_threads(1)
+    env = make_vec_env(LINEAR_ENV_ID, n_envs=1, seed=0, wrapper_class=InterventionalOutcome)
+    agent = SACDPC("MlpPolicy", env, world_model="naive", fit_on="interventional", seed=0, device="cpu", **TINY_AGENT)
+    fitted: list = []
+    original_fit = agent.world_model.fit
+    agent.world_model.fit = lambda data, **kwargs: fitted.append(data) or original_fit(data, **kwargs)
+    agent.learn(200)
+    assert len(fitted) == 2
+    expected = agent.replay_buffer.interventional_transitions()
+    for name in ("obs", "action", "next_obs", "reward"):
+        np.testing.assert_array_equal(getattr(fitted[-1], name), getattr(expected, name))
+    assert agent.replay_buffer.model_buffer.size() > 0

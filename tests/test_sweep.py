@@ -383,6 +383,27 @@ def test_rliable_aggregation_of_synthetic_rows_gives_the_known_iqm(tmp_path) -> 
         write_report(tmp_path, last_evaluations=0)
 
 
+def test_the_report_splits_the_oracle_gap_with_the_do_reference(tmp_path) -> None:
+    finals = {"sac-dpc": [3.0], "sac-mbpo": [1.0], "sac-mbpo-oracle": [9.0], "sac-mbpo-do": [5.0]}
+    _synthetic_sweep(tmp_path, finals)
+    write_report(tmp_path, reps=100, command="report")
+    (entry,) = json.loads((tmp_path / "report" / "report.json").read_text())["groups"]
+    shares = {tuple(gap["algos"]): gap["final"] for gap in entry["gaps"]}
+    assert shares == pytest.approx(
+        {
+            ("sac-dpc", "sac-mbpo", "sac-mbpo-oracle"): 2 / 8,
+            ("sac-mbpo-do", "sac-mbpo", "sac-mbpo-oracle"): 4 / 8,  # what a model fitted on do() outcomes closes
+            ("sac-dpc", "sac-mbpo", "sac-mbpo-do"): 2 / 4,  # the bridge's share of that
+        }
+    )
+    pairs = {(p["x"], p["y"]): p["probability"] for p in entry["probability_of_improvement"]}
+    assert pairs[("sac-dpc", "sac-mbpo-do")] == 0.0 and pairs[("sac-mbpo-do", "sac-mbpo")] == 1.0
+    text = (tmp_path / "report" / "report.md").read_text()
+    assert "gap that sac-mbpo-do closes on the final return, (IQM(sac-mbpo-do) − IQM(sac-mbpo)) / " \
+        "(IQM(sac-mbpo-oracle) − IQM(sac-mbpo)): 50 %." in text  # fmt: skip
+    assert "Share of the sac-mbpo → sac-mbpo-do gap that sac-dpc closes on the final return" in text
+
+
 def test_each_algos_ci_is_its_own_and_the_report_says_what_it_cannot_estimate(tmp_path) -> None:
     rng = np.random.default_rng(1)
     scores = {"a": rng.normal(size=(6, 1)), "b": rng.normal(size=(5, 1))}
@@ -405,8 +426,10 @@ def test_each_algos_ci_is_its_own_and_the_report_says_what_it_cannot_estimate(tm
     report = json.loads((tmp_path / "report" / "report.json").read_text())
     (entry,) = report["groups"]
     assert report["not_run"] == ["T-sac-mbpo-seed1", "T-sac-mbpo-oracle-seed1"]
-    assert entry["gap_closed"] == pytest.approx((3.0 - 1.0) / (9.0 - 1.0))  # IQM of 2 runs: their mean
-    assert entry["gap_closed_last_mean"] == pytest.approx((2.25 - 0.75) / (9.0 - 0.75))  # (final / 2, final) means
+    (gap,) = entry["gaps"]  # no sac-mbpo-do runs: the one gap of sac-dpc, sac-mbpo and the oracle
+    assert gap["algos"] == ["sac-dpc", "sac-mbpo", "sac-mbpo-oracle"]
+    assert gap["final"] == pytest.approx((3.0 - 1.0) / (9.0 - 1.0))  # IQM of 2 runs: their mean
+    assert gap["last_mean"] == pytest.approx((2.25 - 0.75) / (9.0 - 0.75))  # (final / 2, final) means
     cis = {a["algo"]: a["ci"] for a in entry["algos"]}
     assert cis["sac-mbpo"] is None and cis["sac-mbpo-oracle"] is None and cis["sac-dpc"] == pytest.approx([2.0, 4.0])
     pairs = {(p["x"], p["y"]): p["ci"] for p in entry["probability_of_improvement"]}

@@ -3,6 +3,7 @@
 import argparse
 import json
 import pickle
+import re
 import shutil
 import subprocess
 import sys
@@ -345,3 +346,13 @@ def test_the_oracle_trains_unconfounded_and_says_so_when_given_another_kappa() -
     check_env_kwargs("ConfoundedHopper-v0", {"task": "Hopper"})
     with pytest.raises(ValueError, match=r"env kwargs \['task'\] are fixed by the env id ConfoundedHopper-v0"):
         check_env_kwargs("ConfoundedHopper-v0", {"task": "Ant"})
+
+
+def test_load_agent_refuses_a_zip_of_another_model_based_algo(dpc_run) -> None:
+    from sb3_dpc.zoo.agents import load_agent
+
+    for algo, saved in (("sac-mbpo", "a dpc world model with the mbpo host fitted on observed data"),
+                        ("sac-mbpo-do", "(naive, mbpo, interventional)")):  # fmt: skip
+        with pytest.raises(ValueError, match=re.escape(saved)):
+            load_agent(dpc_run / f"{LINEAR}.zip", algo, device="cpu")
+    assert load_agent(dpc_run / f"{LINEAR}.zip", "sac-dpc", device="cpu").fit_on == "observed"

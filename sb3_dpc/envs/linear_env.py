@@ -14,7 +14,7 @@ import numpy as np
 from gymnasium import spaces
 
 from sb3_dpc.envs.confounding import ConfoundingProcess
-from sb3_dpc.envs.mujoco_env import InterventionalMean, monte_carlo_mean
+from sb3_dpc.envs.mujoco_env import InterventionalMean, check_samples, monte_carlo_mean
 from sb3_dpc.envs.termination import TerminationFn, never
 from sb3_dpc.utils import is_int, is_number
 
@@ -144,8 +144,7 @@ class ConfoundedLinearEnv(gym.Env):
     ) -> tuple[np.ndarray, np.ndarray]:
         """Trajectories under do(A = actions), as :meth:`ConfoundedMujocoEnv.interventional_samples`."""
         state0, applied = self._check_state(sim_state), self._check_actions(actions)
-        if n_samples < 2:
-            raise ValueError(f"n_samples must be >= 2 (standard errors need two copies), got {n_samples}")
+        check_samples(n_samples)
         rng = np.random.default_rng(seed)
         k = applied.shape[0]
         obs, reward = np.empty((n_samples, k, self.state_dim)), np.empty((n_samples, k))

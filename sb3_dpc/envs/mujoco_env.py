@@ -16,6 +16,7 @@ from gymnasium import spaces
 from sb3_dpc.envs.confounding import ConfounderDraw, ConfoundingProcess
 from sb3_dpc.envs.scales import DEFAULT_STATE_CONFOUNDING, NATURAL_VELOCITY_SPREAD, actuated_dofs
 from sb3_dpc.envs.termination import TerminationFn, termination_fn_for
+from sb3_dpc.utils import is_int
 
 TASKS: tuple[str, ...] = ("Swimmer", "Hopper", "HalfCheetah", "Ant", "Walker2d", "InvertedPendulum", "InvertedDoublePendulum")
 STATE_EFFECTS: tuple[str, ...] = ("actuated_velocity", "velocity", "all")
@@ -40,8 +41,16 @@ def check_task(task: str) -> str:
     return task
 
 
+def check_samples(n_samples: int) -> None:
+    """Raise a ValueError unless ``n_samples`` (simulator copies of an oracle draw) is an integer >= 1."""
+    if not is_int(n_samples) or n_samples < 1:
+        raise ValueError(f"n_samples must be an integer >= 1, got {n_samples!r}")
+
+
 def monte_carlo_mean(obs: np.ndarray, reward: np.ndarray) -> InterventionalMean:
-    """Mean and standard error over the first axis (the M Monte-Carlo samples) of (M, k, d) and (M, k) arrays."""
+    """Mean and standard error over the first axis (the M >= 2 Monte-Carlo samples) of (M, k, d) and (M, k) arrays."""
+    if obs.shape[0] < 2:
+        raise ValueError(f"n_samples must be >= 2 (standard errors need two copies), got {obs.shape[0]}")
     scale = 1.0 / np.sqrt(obs.shape[0])
     obs_se, reward_se = obs.std(axis=0, ddof=1) * scale, reward.std(axis=0, ddof=1) * scale
     return InterventionalMean(obs.mean(axis=0), reward.mean(axis=0), obs_se, reward_se)
@@ -275,6 +284,7 @@ class ConfoundedMujocoEnv(gym.Env):
         copies keep stepping, so every horizon has a truth. Uses a private simulator; the env's own state and
         random stream are untouched.
 
+        :param n_samples: M >= 1 copies
         :return: observations (M, k, obs_dim) and rewards (M, k)
         """
         actions = np.asarray(actions, dtype=np.float64)
@@ -282,8 +292,7 @@ class ConfoundedMujocoEnv(gym.Env):
             actions = actions[None]
         if actions.ndim != 2 or actions.shape[1:] != self.action_space.shape or actions.shape[0] < 1:
             raise ValueError(f"actions must have shape (k, {self.action_space.shape[0]}) with k >= 1, got {actions.shape}")
-        if n_samples < 2:
-            raise ValueError(f"n_samples must be >= 2 (standard errors need two copies), got {n_samples}")
+        check_samples(n_samples)
         if self._oracle_base is None:
             self._oracle_base = self._make_base(render_mode=None)
         base, rng = self._oracle_base, np.random.default_rng(seed)

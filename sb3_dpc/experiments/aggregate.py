@@ -33,11 +33,26 @@ HOST_PAIRS: tuple[tuple[str, str], ...] = (
 #: evaluations averaged into the steadier endpoint score (:func:`last_mean_scores`)
 LAST_EVALUATIONS = 10
 
-#: (sac-dpc vs sac-mbpo, and vs the unconfounded reference), the comparisons the issue asks for
-DEFAULT_PAIRS: tuple[tuple[str, str], ...] = (("sac-dpc", "sac-mbpo"), ("sac-dpc", "sac-mbpo-oracle"))
+#: (sac-dpc vs sac-mbpo, and vs the unconfounded reference), the comparisons the issue asks for; and, where a sweep
+#: has the reference agent whose model sees do() outcomes, sac-dpc against it and it against sac-mbpo
+DEFAULT_PAIRS: tuple[tuple[str, str], ...] = (
+    ("sac-dpc", "sac-mbpo"),
+    ("sac-dpc", "sac-mbpo-oracle"),
+    ("sac-dpc", "sac-mbpo-do"),
+    ("sac-mbpo-do", "sac-mbpo"),
+)
 
 #: (the bridge, the confounded naive model, the unconfounded reference): the gap of :func:`gap_closed`
 GAP_ALGOS: tuple[str, str, str] = ("sac-dpc", "sac-mbpo", "sac-mbpo-oracle")
+
+#: the gaps a report states where a sweep has their three algos: the bridge's share of the confounded → unconfounded
+#: gap; the share sac-mbpo-do closes (a world model fitted on do() outcomes at the confounded agent's own states: the
+#: most any deconfounding model can close, the rest being the reflex in the real data); the bridge's share of that
+GAPS: tuple[tuple[str, str, str], ...] = (
+    GAP_ALGOS,
+    ("sac-mbpo-do", "sac-mbpo", "sac-mbpo-oracle"),
+    ("sac-dpc", "sac-mbpo", "sac-mbpo-do"),
+)
 
 
 @contextlib.contextmanager

@@ -5,7 +5,8 @@ Every table and figure of a sweep, from its rows alone (``<sweep>/rows/*.json`` 
 
 Training rows: ``report.md`` (per task: IQM of the final deployed return with stratified-bootstrap 95 % CIs, the
 probability of improvement of sac-dpc over sac-mbpo and over sac-mbpo-oracle, the share of the sac-mbpo →
-sac-mbpo-oracle gap sac-dpc closes, all again on the mean of each run's last ``--last-evals`` evaluations, wall clock
+sac-mbpo-oracle gap sac-dpc closes (and, with sac-mbpo-do runs, the share sac-mbpo-do closes and sac-dpc's share of
+the sac-mbpo → sac-mbpo-do gap), all again on the mean of each run's last ``--last-evals`` evaluations, wall clock
 per env step and the machines it was measured on, the world model's error inside the runs at the Table 3 steps and
 averaged over each run with bridge / naive per host, the runs that end early, the cells left out with why and the grid's
 cells without a row yet),
@@ -28,7 +29,7 @@ from rliable import plot_utils
 from sb3_dpc.cli import OneLineArgumentParser, int_at_least, positive_int
 from sb3_dpc.experiments.aggregate import (
     DEFAULT_PAIRS,
-    GAP_ALGOS,
+    GAPS,
     IN_RUN_MEAN_FROM,
     LAST_EVALUATIONS,
     Group,
@@ -138,8 +139,11 @@ def summarise(
             "env": group.env, "variant": group.variant, "algos": algos, "probability_of_improvement": improvement,
             "machines": machine_counts([row for runs in group.runs.values() for row in runs]),
             "last_evaluations": last, "probability_of_improvement_last_mean": last_improvement, "short_runs": short,
-            "gap_closed": gap_closed({a: v[0] for a, v in iqm.items()}),
-            "gap_closed_last_mean": gap_closed({a: v[0] for a, v in last_iqm.items()}),
+            "gaps": [
+                {"algos": list(gap), "final": gap_closed({a: v[0] for a, v in iqm.items()}, gap),
+                 "last_mean": gap_closed({a: v[0] for a, v in last_iqm.items()}, gap)}
+                for gap in GAPS if set(gap) <= set(group.runs)
+            ],
             "in_run_model_error": in_run_model_errors(group), "in_run_model_error_means": means,
             "host_ratios": host_ratios(means, {a["algo"]: a["ms_per_env_step"] for a in algos}),
         })  # fmt: skip
@@ -155,8 +159,8 @@ def _estimate(point: float, ci: list[float] | None) -> str:
     return f"{point:.2f} [{ci[0]:.2f}, {ci[1]:.2f}]" if ci is not None else f"{point:.2f} [one run: no CI]"
 
 
-def _gap_line(share: float | None, what: str) -> list[str]:
-    bridge, naive, reference = GAP_ALGOS
+def _gap_line(share: float | None, what: str, algos: Sequence[str]) -> list[str]:
+    bridge, naive, reference = algos
     text = (
         f"{100 * share:.0f} %"
         if share is not None
@@ -192,7 +196,6 @@ def markdown(
     ]
     for entry in summary:
         name = entry["env"] + (f" [{entry['variant']}]" if entry["variant"] else "")
-        gap_algos = set(GAP_ALGOS) <= {algo["algo"] for algo in entry["algos"]}  # the gap lines need all three
         lines += [f"### {name}", "", "| algo | seeds | env steps | IQM [95 % CI] | mean | ms per env step | model fit s | "
                   "rollout s |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for algo in entry["algos"]:
@@ -211,8 +214,8 @@ def markdown(
                 "steps every run evaluated at.",
             ]
         lines += _improvement_table(entry["probability_of_improvement"])
-        if gap_algos:
-            lines += _gap_line(entry["gap_closed"], "the final return")
+        for gap in entry["gaps"]:
+            lines += _gap_line(gap["final"], "the final return", gap["algos"])
         lines += [
             "",
             f"The mean of each run's last {entry['last_evaluations']} evaluations (all of them in a run with fewer; a "
@@ -226,8 +229,8 @@ def markdown(
                 f"| {algo['algo']} | {_estimate(algo['last_mean_iqm'], algo['last_mean_ci'])} | {algo['last_mean_mean']:.2f} |"
             )
         lines += _improvement_table(entry["probability_of_improvement_last_mean"])
-        if gap_algos:
-            lines += _gap_line(entry["gap_closed_last_mean"], f"the mean of the last {entry['last_evaluations']} evaluations")
+        for gap in entry["gaps"]:
+            lines += _gap_line(gap["last_mean"], f"the mean of the last {entry['last_evaluations']} evaluations", gap["algos"])
         if entry["in_run_model_error"]:
             lines += _in_run_table(entry["in_run_model_error"])
         if entry["in_run_model_error_means"]:

@@ -62,6 +62,7 @@ def build_agent(
                 env,
                 world_model=spec.world_model,
                 rollout_strategy=spec.rollout_strategy,
+                fit_on=spec.fit_on,
                 oracle_env=gym.make(env_id, **env_kwargs),
                 **agent_kwargs,
                 **common,
@@ -112,13 +113,11 @@ def load_agent(path: str | os.PathLike[str], algo: str, env: VecEnv | None = Non
         agent = spec.agent_class.load(path, env=env, device=device, **kwargs)
     except LOAD_ERRORS as error:
         raise ValueError(f"cannot load the agent {path}: {_one_line(error)}") from error
-    if isinstance(agent, SACDPC) and (agent.world_model_name, agent.rollout_strategy_name) != (
-        spec.world_model,
-        spec.rollout_strategy,
-    ):
+    saved = (agent.world_model_name, agent.rollout_strategy_name, agent.fit_on) if isinstance(agent, SACDPC) else None
+    if saved is not None and saved != (spec.world_model, spec.rollout_strategy, spec.fit_on):
         raise ValueError(
-            f"{path} holds a {agent.world_model_name} world model with the {agent.rollout_strategy_name} host, "
-            f"not --algo {algo} ({spec.world_model}, {spec.rollout_strategy})"
+            f"{path} holds a {saved[0]} world model with the {saved[1]} host fitted on {saved[2]} data, not --algo "
+            f"{algo} ({spec.world_model}, {spec.rollout_strategy}, {spec.fit_on})"
         )
     return agent
 

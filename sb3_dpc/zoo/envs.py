@@ -1,6 +1,7 @@
 """
 Training and deployment VecEnvs with the RL Zoo's wrappers: ``n_envs`` copies (``--vec-env dummy|subproc``),
-Monitor files in the run folder, ``VecNormalize`` (``normalize``) and ``VecFrameStack`` (``frame_stack``).
+Monitor files in the run folder, ``VecNormalize`` (``normalize``) and ``VecFrameStack`` (``frame_stack``), and the
+training envs' wrapper of an algo that needs one (``sac-mbpo-do``: :class:`InterventionalOutcome`).
 
 The deployment env is the same task with kappa = 0; under ``normalize`` it is a ``VecNormalize`` that neither
 updates its statistics nor normalises rewards (EvalCallback copies the training statistics into it before each
@@ -18,6 +19,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecFrameStack, VecNormalize
 
 from sb3_dpc.algos import ALGOS
+from sb3_dpc.envs.wrappers import InterventionalOutcome
 
 VEC_ENV_CLASSES: dict[str, type[VecEnv]] = {"dummy": DummyVecEnv, "subproc": SubprocVecEnv}
 
@@ -87,6 +89,11 @@ def train_env_kwargs(algo: str, env_kwargs: dict[str, Any]) -> dict[str, Any]:
     return kwargs
 
 
+def train_env_wrapper(algo: str) -> type[gym.Wrapper] | None:
+    """The wrapper of each training env of ``algo`` (``sac-mbpo-do``: :class:`InterventionalOutcome`), or None."""
+    return InterventionalOutcome if ALGOS[algo].fit_on == "interventional" else None
+
+
 def make_envs(
     env_id: str,
     n_envs: int,
@@ -99,6 +106,7 @@ def make_envs(
     vecnormalize_path: str | os.PathLike[str] | None = None,
     frame_stack: int | None = None,
     render_mode: str | None = None,
+    wrapper_class: type[gym.Wrapper] | None = None,
 ) -> VecEnv:
     """
     ``n_envs`` copies of the env, wrapped as the zoo does.
@@ -114,6 +122,7 @@ def make_envs(
     :param vecnormalize_path: saved VecNormalize statistics to load (a continued run, enjoy)
     :param frame_stack: frames stacked by VecFrameStack
     :param render_mode: the envs' render mode (enjoy's ``--video``: "rgb_array")
+    :param wrapper_class: wraps each env after its Monitor (:func:`train_env_wrapper`)
     """
     if vec_env not in VEC_ENV_CLASSES:
         raise ValueError(f"vec_env must be one of {list(VEC_ENV_CLASSES)}, got {vec_env!r}")
@@ -127,6 +136,7 @@ def make_envs(
         seed=seed,
         env_kwargs=kwargs,
         monitor_dir=None if monitor_dir is None else str(monitor_dir),
+        wrapper_class=wrapper_class,
         vec_env_cls=VEC_ENV_CLASSES[vec_env],
     )
     if vecnormalize_path is not None:

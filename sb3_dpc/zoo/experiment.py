@@ -26,7 +26,7 @@ from sb3_dpc.utils import atomic_write_json, atomic_write_text, continuation_see
 from sb3_dpc.zoo.agents import build_agent, load_agent, load_replay_buffer
 from sb3_dpc.zoo.callbacks import AtomicCheckpointCallback, AtomicEvalCallback, AtomicSaveVecNormalizeCallback, atomic_save
 from sb3_dpc.zoo.deployment import open_run
-from sb3_dpc.zoo.envs import check_confounded_env, check_env_kwargs, make_envs, train_env_kwargs
+from sb3_dpc.zoo.envs import check_confounded_env, check_env_kwargs, make_envs, train_env_kwargs, train_env_wrapper
 from sb3_dpc.zoo.layout import CHECKPOINT_PREFIX, RunFolder, next_run_folder, tb_log_name
 from sb3_dpc.zoo.progress import progress_callback
 
@@ -365,7 +365,16 @@ def _make_agent(
         "vecnormalize_path": vecnormalize,
         "frame_stack": resolved.get("frame_stack"),
     }
-    train_env = make_envs(env_id, resolved["n_envs"], seed, env_kwargs, monitor_dir=run.path, vec_env=vec_env, **wrappers)
+    train_env = make_envs(
+        env_id,
+        resolved["n_envs"],
+        seed,
+        env_kwargs,
+        monitor_dir=run.path,
+        vec_env=vec_env,
+        wrapper_class=train_env_wrapper(algo),
+        **wrappers,
+    )
     eval_env = make_envs(
         env_id, n_eval_envs, seed + 1000, resolved["env_kwargs"], deployment=True, vec_env=vec_env, **wrappers
     )

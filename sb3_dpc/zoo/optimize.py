@@ -23,7 +23,7 @@ from sb3_dpc.algos import ALGOS
 from sb3_dpc.hyperparams import check_values, merge_params
 from sb3_dpc.utils import atomic_write_text
 from sb3_dpc.zoo.agents import build_agent
-from sb3_dpc.zoo.envs import make_envs, train_env_kwargs
+from sb3_dpc.zoo.envs import make_envs, train_env_kwargs, train_env_wrapper
 from sb3_dpc.zoo.experiment import resolve_run
 
 SAMPLERS: tuple[str, ...] = ("tpe", "random")
@@ -173,7 +173,8 @@ def optimize(
     def objective(trial: optuna.Trial) -> float:
         train_kwargs = train_env_kwargs(algo, config["env_kwargs"])
         train_env = make_envs(env_id, config["n_envs"], seed + trial.number, train_kwargs, vec_env=vec_env,
-                              normalize=config.get("normalize"), frame_stack=config.get("frame_stack"))  # fmt: skip
+                              normalize=config.get("normalize"), frame_stack=config.get("frame_stack"),
+                              wrapper_class=train_env_wrapper(algo))  # fmt: skip
         action_dim = int(train_env.action_space.shape[0])
         sampled = sample_params(trial, algo, config, action_dim)
         trial.set_user_attr("hyperparams", sampled)
