@@ -135,13 +135,13 @@ def summarise(
             if row["timesteps"][-1] < last_step
         ]
         means = in_run_error_means(group, in_run_from)
+        points, last_points = ({a: v[0] for a, v in estimates.items()} for estimates in (iqm, last_iqm))
         out.append({
             "env": group.env, "variant": group.variant, "algos": algos, "probability_of_improvement": improvement,
             "machines": machine_counts([row for runs in group.runs.values() for row in runs]),
             "last_evaluations": last, "probability_of_improvement_last_mean": last_improvement, "short_runs": short,
             "gaps": [
-                {"algos": list(gap), "final": gap_closed({a: v[0] for a, v in iqm.items()}, gap),
-                 "last_mean": gap_closed({a: v[0] for a, v in last_iqm.items()}, gap)}
+                {"algos": list(gap), "final": gap_closed(points, gap), "last_mean": gap_closed(last_points, gap)}
                 for gap in GAPS if set(gap) <= set(group.runs)
             ],
             "in_run_model_error": in_run_model_errors(group), "in_run_model_error_means": means,
