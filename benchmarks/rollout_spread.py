@@ -1,0 +1,128 @@
+"""
+The one-step predictive distribution that model rollouts sample, against the env's own do() draws, for world models
+saved in agent checkpoints, at the same states and actions.
+
+The states are the real next observations of the last ``--recent`` rows of one run's saved replay buffer (where that
+run's rollouts start at its latest fits), the actions its policy's stochastic ones (as a rollout takes them). At each
+state the env's oracle draws ``--draws`` next observations and rewards under do(a) (kappa = 0, fresh U); each model
+draws as many with ``world_model.sample`` (the MBPO host's step: a random elite's Gaussian for the naive model, the
+bridge at one w ~ p(w | s) for the bridge); for a bridge, the uncertainty-aware hosts' step (the bridge at one shared
+draw plus its held-out residual noise) is scored as well, as ``<name>+residual``. Per model: the squared error of the
+draws' mean (state in units of the buffer's per-dimension std, summed over dimensions then averaged over states;
+reward raw), the draws' variance (the same units) beside the oracle's, and the energy score of the state draws
+(lower is better; the oracle against its own independent draws is the floor).
+
+    python benchmarks/rollout_spread.py --env ConfoundedHalfCheetah-v0 --env-kwargs reward_confounding:0.3 \
+        --states RUN/rl_model_50000_steps.zip RUN/rl_model_replay_buffer_50000_steps.pkl \
+        --model sac-mbpo-do=RUN/rl_model_50000_steps.zip --model sac-dpc=OTHER/rl_model_50000_steps.zip \
+        --out results/policy/halfcheetah_60k_do/rollout_spread_seed0.json
+"""
+
+import argparse
+import pickle
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+
+import sb3_dpc  # noqa: F401 (registers the envs)
+from sb3_dpc.algos import SACDPC
+from sb3_dpc.buffers import ProxyReplayBuffer
+from sb3_dpc.utils import atomic_write_json, parse_key_values
+from sb3_dpc.world_models.bridge import BridgeWorldModel
+
+METRICS = ("state_mean_se", "state_var", "reward_mean_se", "reward_var", "energy_score")
+
+
+def energy_score(draws: np.ndarray, truth: np.ndarray) -> float:
+    """Mean over states of E|X - Y| - E|X - X'| / 2 for (M, n, d) model draws X (M even) and oracle draws Y."""
+    half = draws.shape[0] // 2
+    cross = np.linalg.norm(draws[:half, None] - truth[None, :half], axis=-1).mean()
+    spread = np.linalg.norm(draws[:half, None] - draws[None, half : 2 * half], axis=-1).mean()
+    return float(cross - 0.5 * spread)
+
+
+def scores(
+    obs: np.ndarray, reward: np.ndarray, true_obs: np.ndarray, true_reward: np.ndarray, scale: np.ndarray
+) -> dict[str, float]:
+    """The METRICS of (M, n, ds) / (M, n) draws against the oracle's draws of the same shapes."""
+    obs, true_obs = obs / scale, true_obs / scale
+    return {
+        "state_mean_se": float(((obs.mean(0) - true_obs.mean(0)) ** 2).sum(-1).mean()),
+        "state_var": float(obs.var(0).sum(-1).mean()),
+        "reward_mean_se": float(((reward.mean(0) - true_reward.mean(0)) ** 2).mean()),
+        "reward_var": float(reward.var(0).mean()),
+        "energy_score": energy_score(obs, true_obs),
+    }
+
+
+def residual_draws(world_model: BridgeWorldModel, obs: np.ndarray, action: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The uncertainty-aware hosts' step (``rollouts.base.model_step``): a random elite's bridge at one draw plus noise."""
+    mean, var = world_model.member_predictions(obs, action, rng, proxy_samples=1)
+    members, rows = rng.integers(mean.shape[0], size=mean.shape[1]), np.arange(mean.shape[1])
+    return mean[members, rows] + np.sqrt(var[members, rows]) * rng.standard_normal(mean.shape[1:])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", required=True, help="the training env id, e.g. ConfoundedHalfCheetah-v0")
+    parser.add_argument("--env-kwargs", nargs="*", default=[], help="key:value pairs, as the training run's")
+    parser.add_argument("--states", nargs=2, required=True, metavar=("AGENT_ZIP", "BUFFER_PKL"))
+    parser.add_argument("--model", action="append", required=True, metavar="NAME=AGENT_ZIP")
+    parser.add_argument("--n-states", type=int, default=200)
+    parser.add_argument("--recent", type=int, default=5000)
+    parser.add_argument("--draws", type=int, default=64)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", required=True, help="JSON file")
+    args = parser.parse_args()
+    models = dict(entry.split("=", 1) for entry in args.model if "=" in entry)
+    if len(models) != len(args.model):
+        parser.error("--model takes NAME=AGENT_ZIP")
+    if args.draws < 2 or args.draws % 2 or args.n_states < 1 or args.recent < args.n_states:
+        parser.error("--draws must be even and >= 2, --n-states >= 1 and --recent >= --n-states")
+    th.set_num_threads(1)
+
+    with open(args.states[1], "rb") as file:
+        buffer = pickle.load(file)
+    if not isinstance(buffer, ProxyReplayBuffer) or buffer.n_envs != 1:
+        parser.error(f"{args.states[1]} must hold a one-env ProxyReplayBuffer (a model-based run's)")
+    stored = buffer.buffer_size if buffer.full else buffer.pos
+    if stored < args.recent:
+        parser.error(f"{args.states[1]} holds {stored} rows, fewer than --recent {args.recent}")
+    rng = np.random.default_rng(args.seed)
+    rows = np.sort(rng.choice(np.arange(stored - args.recent, stored), args.n_states, replace=False))
+    obs, sim_states = buffer.next_observations[rows, 0], buffer.extras["sim_state"][rows, 0]
+    scale = buffer.next_observations[:stored, 0].std(axis=0) + 1e-8
+    action, _ = SACDPC.load(args.states[0], device="cpu").predict(obs, deterministic=False)
+
+    env: Any = gym.make(args.env, **parse_key_values(args.env_kwargs, "--env-kwargs")).unwrapped
+    truth = [
+        env.interventional_samples(s, a[None], args.draws, seed=args.seed + i)
+        for i, (s, a) in enumerate(zip(sim_states, action, strict=True))
+    ]
+    true_obs, true_reward = np.stack([o[:, 0] for o, _ in truth], 1), np.stack([r[:, 0] for _, r in truth], 1)
+    order = np.r_[args.draws // 2 : args.draws, 0 : args.draws // 2]  # the oracle against its own other half
+    results = {"oracle": scores(true_obs[order], true_reward[order], true_obs, true_reward, scale)}
+
+    flat_obs = np.repeat(obs[None], args.draws, 0).reshape(-1, obs.shape[1])
+    flat_action = np.repeat(action[None], args.draws, 0).reshape(-1, action.shape[1])
+    for name, path in models.items():
+        world_model = SACDPC.load(path, device="cpu").world_model
+        model_rng = np.random.default_rng(args.seed + 1)
+        draw_obs, draw_reward = world_model.sample(flat_obs, flat_action, model_rng)
+        shape = (args.draws, args.n_states)
+        results[name] = scores(draw_obs.reshape(*shape, -1), draw_reward.reshape(shape), true_obs, true_reward, scale)
+        if isinstance(world_model, BridgeWorldModel):
+            draws = residual_draws(world_model, flat_obs, flat_action, model_rng).reshape(*shape, -1)
+            results[f"{name}+residual"] = scores(draws[..., :-1], draws[..., -1], true_obs, true_reward, scale)
+    for name, values in results.items():
+        print(f"{name:>24}", " ".join(f"{key} {values[key]:.4f}" for key in METRICS))
+    payload = {"args": vars(args), "results": results}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(args.out, payload)
+
+
+if __name__ == "__main__":
+    main()
