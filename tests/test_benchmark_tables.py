@@ -1,9 +1,10 @@
-"""The summary-table scripts under benchmarks/ read sweep rows as the sweep writes them."""
+"""The summary-table scripts under benchmarks/ read sweep rows as the sweep writes them; the scores they compute."""
 
 import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -104,3 +105,21 @@ def test_proxy_noise_table_compares_the_dpc_with_another_bridges_rows(tmp_path: 
         script.table([main], compare_dpc=[fewer])
     with pytest.raises(ValueError, match="one folder per folder"):
         script.table([main, main], compare_dpc=[other])
+
+
+def test_rollout_spread_scores_a_shifted_and_a_collapsed_model_against_the_truth() -> None:
+    script = _load_script("rollout_spread")
+    rng = np.random.default_rng(0)
+    truth_obs, truth_reward = rng.normal(size=(400, 30, 3)), rng.normal(size=(400, 30))
+    scale = np.full(3, 2.0)
+    own = script.scores(truth_obs[::-1], truth_reward[::-1], truth_obs, truth_reward, scale)
+    assert own["state_mean_se"] == pytest.approx(0.0, abs=1e-12)
+    assert own["state_var"] == pytest.approx(3 * 0.25, rel=0.05)  # three dims of variance 1 in units of 2
+    shifted = script.scores(truth_obs + 1.0, truth_reward + 0.5, truth_obs, truth_reward, scale)
+    assert shifted["state_mean_se"] == pytest.approx(3 * 0.25)  # (1 / 2)^2 per dim
+    assert shifted["reward_mean_se"] == pytest.approx(0.25)
+    assert shifted["state_var"] == pytest.approx(own["state_var"])
+    collapsed = script.scores(np.zeros_like(truth_obs), np.zeros_like(truth_reward), truth_obs, truth_reward, scale)
+    assert collapsed["state_var"] == 0.0 and collapsed["reward_var"] == 0.0
+    fresh = script.scores(rng.normal(size=truth_obs.shape), truth_reward, truth_obs, truth_reward, scale)
+    assert fresh["energy_score"] < collapsed["energy_score"] < shifted["energy_score"]
