@@ -123,3 +123,36 @@ def test_rollout_spread_scores_a_shifted_and_a_collapsed_model_against_the_truth
     assert collapsed["state_var"] == 0.0 and collapsed["reward_var"] == 0.0
     fresh = script.scores(rng.normal(size=truth_obs.shape), truth_reward, truth_obs, truth_reward, scale)
     assert fresh["energy_score"] < collapsed["energy_score"] < shifted["energy_score"]
+
+
+def test_fit_cost_alternates_the_first_model_and_pairs_each_repeats_fits() -> None:
+    fit_cost = _load_script("fit_cost")
+    calls = []
+    seconds = iter([1.0, 1.2, 3.0, 2.0, 1.0, 1.1])
+
+    def fit(name: str) -> float:
+        calls.append(name)
+        return next(seconds)
+
+    runs = fit_cost.time_pairs(fit, repeats=3)
+    assert calls == ["naive", "dpc", "dpc", "naive", "naive", "dpc"]
+    assert runs == {"naive": [1.0, 2.0, 1.0], "dpc": [1.2, 3.0, 1.1]}
+    medians, ratios = fit_cost.summarize(runs)
+    assert medians == {"naive": 1.0, "dpc": 1.2}
+    assert ratios == pytest.approx([1.2, 1.5, 1.1])
+
+
+def test_same_seed_table_reads_rows_and_evaluations_and_marks_an_unfinished_window(tmp_path: Path) -> None:
+    table = _load_script("same_seed_table")
+    row = tmp_path / "row.json"
+    row.write_text(json.dumps({"timesteps": [2000, 4000, 6000], "deployed_return": [10.0, 20.0, 30.0]}))
+    npz = tmp_path / "evaluations.npz"
+    np.savez(npz, timesteps=np.array([2000, 4000]), results=np.array([[1.0, 3.0], [5.0, 7.0]]))
+    timesteps, returns = table.read_curve(npz)
+    np.testing.assert_array_equal(returns, [2.0, 6.0])
+    partial = table.table_line(0, "do", timesteps, returns, [2000, 4000, 6000], (2000, 6000))
+    assert partial == "| 0 | do | 2 | 6 |  | 4 (to 4k) |"
+    finished = table.table_line(1, "mbpo", *table.read_curve(row), [4000], (4000, 6000))
+    assert finished == "| 1 | mbpo | 20 | 25 |"
+    with pytest.raises(ValueError, match="evaluations.npz"):
+        table.read_curve(tmp_path / "monitor.csv")
