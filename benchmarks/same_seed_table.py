@@ -1,19 +1,24 @@
 """
-Deployed returns of several agents' runs at the same seeds, side by side: every ``--every`` env steps, and the mean of
-every evaluation in ``--window`` (a steadier endpoint than one evaluation), as markdown.
+Several agents' runs at the same seeds, side by side: the deployed return (or an in-run model error) every
+``--every`` env steps, and its mean over ``--window`` (a steadier endpoint than one evaluation), as markdown.
 
-Each ``--rows NAME=PATH`` is one table line per seed, in the order given; ``{seed}`` in PATH stands for the seed. PATH
-is a sweep row (``rows/<cell>.json``: its ``timesteps`` and ``deployed_return``) or a run's SB3 ``evaluations.npz``
-(``results`` averaged over episodes), so a run still in progress, or stopped, is read where it stands; a window it
-has not reached to its end is marked with the last step it has.
+Each ``--rows NAME=PATH`` is one table line per seed, in the order given; ``{seed}`` in PATH stands for the seed, and
+PATH may be a glob: the files it matches, in name order, are one run's segments (a run continued from a checkpoint),
+each adding the steps after the previous one's last. A file is a sweep row (``rows/<cell>.json``), a run's SB3
+``evaluations.npz`` (``results`` averaged over episodes) or a run's ``timing.json`` / ``rl_model_timing_<k>_steps.json``,
+so a run still in progress, or stopped, is read where it stands; a window it has not reached to its end is marked
+with the last step it has. ``--metric`` is ``deployed_return`` (rows and evaluations) or a key of the runs' logged
+held-out model errors (``kstep_error_1``, ``reward_kstep_error_5``, ...: rows and timing files); a column shows the
+latest value logged in the ``--every`` steps up to it.
 
     python benchmarks/same_seed_table.py --seeds 0 1 \
-        --rows sac-mbpo-do=results/policy/hopper_60k_do/partial/seed{seed}/evaluations.npz \
-        --rows sac-mbpo=results/policy/hopper_60k/sweep/rows/ConfoundedHopper-v0-sac-mbpo-seed{seed}.json \
+        --rows "sac-mbpo-do=results/policy/hopper_60k_do/partial/seed{seed}/*/evaluations.npz" \
+        --rows "sac-mbpo=results/policy/hopper_60k/sweep/rows/ConfoundedHopper-v0-sac-mbpo-seed{seed}.json" \
         --out results/policy/hopper_60k_do/same_seed.md
 """
 
 import argparse
+import glob
 import json
 import shlex
 import sys
@@ -23,25 +28,55 @@ import numpy as np
 
 from sb3_dpc.utils import atomic_write_text
 
+RETURN = "deployed_return"
 
-def read_curve(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(timesteps, mean deployed return) of a sweep row JSON or an ``evaluations.npz``."""
-    if path.suffix == ".json":
-        row = json.loads(path.read_text())
-        return np.asarray(row["timesteps"]), np.asarray(row["deployed_return"], dtype=float)
+
+def read_curve(path: Path, metric: str = RETURN) -> tuple[np.ndarray, np.ndarray]:
+    """(timesteps, values) of ``metric`` in a sweep row JSON, an ``evaluations.npz`` or a run's timing JSON."""
     if path.suffix == ".npz":
+        if metric != RETURN:
+            raise ValueError(f"{path}: an evaluations.npz has only {RETURN}, not {metric}")
         with np.load(path) as data:
             return data["timesteps"], data["results"].mean(axis=1)
-    raise ValueError(f"{path}: expected a sweep row (.json) or an evaluations.npz, got {path.suffix or 'no suffix'}")
+    if path.suffix != ".json":
+        raise ValueError(
+            f"{path}: expected a sweep row or timing (.json) or an evaluations.npz, got {path.suffix or 'no suffix'}"
+        )
+    payload = json.loads(path.read_text())
+    if metric == RETURN:
+        if "deployed_return" not in payload:
+            raise ValueError(f"{path}: no deployed_return (a timing file has model errors only)")
+        return np.asarray(payload["timesteps"]), np.asarray(payload["deployed_return"], dtype=float)
+    entries = payload.get("timing", payload).get("kstep_errors") or []
+    entries = [entry for entry in entries if metric in entry]
+    if not entries:
+        raise ValueError(f"{path}: no logged {metric}")
+    return np.array([entry["timesteps"] for entry in entries]), np.array([entry[metric] for entry in entries], dtype=float)
 
 
-def table_line(seed: int, name: str, timesteps: np.ndarray, returns: np.ndarray, columns: list[int], window) -> str:
-    at = dict(zip(timesteps.tolist(), returns.tolist(), strict=True))
-    cells = [f"{at[step]:.0f}" if step in at else "" for step in columns]
-    inside = [value for step, value in at.items() if window[0] <= step <= window[1]]
-    mean = f"{np.mean(inside):.0f}" if inside else ""
-    if inside and max(at) < window[1]:
-        mean += f" (to {max(at) // 1000}k)"
+def read_segments(paths: list[Path], metric: str = RETURN) -> tuple[np.ndarray, np.ndarray]:
+    """One run's series from its segments in order, each contributing the steps after the previous ones' last."""
+    steps: list[int] = []
+    values: list[float] = []
+    for path in paths:
+        for step, value in zip(*read_curve(path, metric), strict=True):
+            if not steps or step > steps[-1]:
+                steps.append(int(step))
+                values.append(float(value))
+    return np.array(steps), np.array(values)
+
+
+def table_line(seed: int, name: str, timesteps: np.ndarray, values: np.ndarray, columns: list[int], window, digits=0) -> str:
+    spacing = columns[1] - columns[0] if len(columns) > 1 else columns[0]
+    cells = []
+    for column in columns:
+        inside = (timesteps <= column) & (timesteps > column - spacing)
+        cells.append(f"{values[inside][-1]:.{digits}f}" if inside.any() else "")
+    in_window = (timesteps >= window[0]) & (timesteps <= window[1])
+    mean = f"{values[in_window].mean():.{digits}f}" if in_window.any() else ""
+    own_spacing = int(np.median(np.diff(timesteps))) if len(timesteps) > 1 else 0
+    if in_window.any() and timesteps[-1] + own_spacing <= window[1]:
+        mean += f" (to {timesteps[-1] // 1000}k)"
     return f"| {seed} | {name} | " + " | ".join(cells + [mean]) + " |"
 
 
@@ -49,11 +84,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rows", action="append", required=True, metavar="NAME=PATH", help="one line per seed")
     parser.add_argument("--seeds", nargs="+", type=int, required=True)
+    parser.add_argument("--metric", default=RETURN, help=f"{RETURN} (default) or a logged model-error key")
     parser.add_argument("--every", type=int, default=4000, help="column spacing in env steps (default 4000)")
     parser.add_argument("--last", type=int, default=60000, help="last column's env step (default 60000)")
     parser.add_argument("--window", nargs=2, type=int, default=[30000, 60000], metavar=("FROM", "TO"))
+    parser.add_argument("--digits", type=int, default=None, help="decimals (default 0 for returns, 4 for errors)")
     parser.add_argument("--out", help="markdown file (default: print only)")
     args = parser.parse_args()
+    if args.metric != RETURN and "kstep_error_" not in args.metric:
+        parser.error(f"--metric must be {RETURN} or a model-error key such as kstep_error_1, got {args.metric!r}")
     sources = []
     for spec in args.rows:
         name, sep, pattern = spec.partition("=")
@@ -62,20 +101,25 @@ def main() -> None:
         sources.append((name, pattern))
     if args.every <= 0 or args.last < args.every:
         parser.error(f"--every must be positive and at most --last, got {args.every} and {args.last}")
+    digits = args.digits if args.digits is not None else (0 if args.metric == RETURN else 4)
     columns = list(range(args.every, args.last + 1, args.every))
     lines = [
         "Command: `python benchmarks/same_seed_table.py " + shlex.join(sys.argv[1:]) + "`",
         "",
-        "| seed | algo | " + " | ".join(f"{step // 1000}k" for step in columns)
+        f"| seed | {args.metric}: algo | " + " | ".join(f"{step // 1000}k" for step in columns)
         + f" | mean {args.window[0] // 1000}k–{args.window[1] // 1000}k |",
         "|---|---|" + "---|" * (len(columns) + 1),
     ]  # fmt: skip
     for seed in args.seeds:
         for name, pattern in sources:
-            path = Path(pattern.format(seed=seed))
-            if not path.is_file():
-                parser.error(f"--rows {name}: no file {path} for seed {seed}")
-            lines.append(table_line(seed, name, *read_curve(path), columns, args.window))
+            paths = [Path(path) for path in sorted(glob.glob(pattern.format(seed=seed)))]
+            if not paths:
+                parser.error(f"--rows {name}: no file matches {pattern.format(seed=seed)} for seed {seed}")
+            try:
+                series = read_segments(paths, args.metric)
+            except ValueError as error:
+                parser.error(f"--rows {name}: {error}")
+            lines.append(table_line(seed, name, *series, columns, args.window, digits))
     text = "\n".join(lines) + "\n"
     print(text, end="")
     if args.out:
