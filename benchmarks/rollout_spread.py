@@ -58,6 +58,19 @@ def scores(
     }
 
 
+def oracle_scores(true_obs: np.ndarray, true_reward: np.ndarray, scale: np.ndarray) -> dict[str, float]:
+    """
+    The floors of :func:`scores`: a perfect model's, the oracle's draws against themselves. Its energy score pairs
+    each half of the draws with the other; its mean errors are half the squared difference of the two halves' means,
+    an unbiased estimate of what a perfect model's ``M`` draws score against ``M`` true ones (2 var / M).
+    """
+    half = true_obs.shape[0] // 2
+    order = np.r_[half : 2 * half, 0:half]
+    floor = scores(true_obs[order], true_reward[order], true_obs, true_reward, scale)
+    halves = scores(true_obs[:half], true_reward[:half], true_obs[half : 2 * half], true_reward[half : 2 * half], scale)
+    return floor | {key: halves[key] / 2 for key in ("state_mean_se", "reward_mean_se")}
+
+
 def residual_draws(world_model: BridgeWorldModel, obs: np.ndarray, action: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """The uncertainty-aware hosts' step (``rollouts.base.model_step``): a random elite's bridge at one draw plus noise."""
     mean, var = world_model.member_predictions(obs, action, rng, proxy_samples=1)
@@ -77,9 +90,17 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", required=True, help="JSON file")
     args = parser.parse_args()
-    models = dict(entry.split("=", 1) for entry in args.model if "=" in entry)
-    if len(models) != len(args.model):
-        parser.error("--model takes NAME=AGENT_ZIP")
+    models: dict[str, str] = {}
+    for entry in args.model:
+        name, sep, path = entry.partition("=")
+        if not sep or not name or not path:
+            parser.error(f"--model takes NAME=AGENT_ZIP, got {entry!r}")
+        if name in models or name == "oracle" or name.endswith("+residual"):
+            parser.error(f"--model names must be distinct, not 'oracle' and not end in '+residual', got {name!r}")
+        models[name] = path
+    for path in [args.states[0], *models.values()]:
+        if list(Path(path).parent.glob("**/*vecnormalize*.pkl")):
+            parser.error(f"{path}: the run normalized its observations (VecNormalize), which this script does not undo")
     if args.draws < 2 or args.draws % 2 or args.n_states < 1 or args.recent < args.n_states:
         parser.error("--draws must be even and >= 2, --n-states >= 1 and --recent >= --n-states")
     th.set_num_threads(1)
@@ -88,13 +109,17 @@ def main() -> None:
         buffer = pickle.load(file)
     if not isinstance(buffer, ProxyReplayBuffer) or buffer.n_envs != 1:
         parser.error(f"{args.states[1]} must hold a one-env ProxyReplayBuffer (a model-based run's)")
+    if "sim_state" not in buffer.extras:
+        parser.error(f"{args.states[1]} has no simulator states (the run's buffer had store_sim_state=False)")
     stored = buffer.buffer_size if buffer.full else buffer.pos
     if stored < args.recent:
         parser.error(f"{args.states[1]} holds {stored} rows, fewer than --recent {args.recent}")
     rng = np.random.default_rng(args.seed)
-    rows = np.sort(rng.choice(np.arange(stored - args.recent, stored), args.n_states, replace=False))
+    newest = (buffer.pos - 1 - np.arange(args.recent)) % buffer.buffer_size  # a full buffer's newest rows end at pos
+    rows = np.sort(rng.choice(newest, args.n_states, replace=False))
     obs, sim_states = buffer.next_observations[rows, 0], buffer.extras["sim_state"][rows, 0]
-    scale = buffer.next_observations[:stored, 0].std(axis=0) + 1e-8
+    std = buffer.next_observations[:stored, 0].std(axis=0)
+    scale = np.where(std > 1e-8, std, 1.0)  # a constant dimension in raw units
     action, _ = SACDPC.load(args.states[0], device="cpu").predict(obs, deterministic=False)
 
     env: Any = gym.make(args.env, **parse_key_values(args.env_kwargs, "--env-kwargs")).unwrapped
@@ -103,8 +128,7 @@ def main() -> None:
         for i, (s, a) in enumerate(zip(sim_states, action, strict=True))
     ]
     true_obs, true_reward = np.stack([o[:, 0] for o, _ in truth], 1), np.stack([r[:, 0] for _, r in truth], 1)
-    order = np.r_[args.draws // 2 : args.draws, 0 : args.draws // 2]  # the oracle against its own other half
-    results = {"oracle": scores(true_obs[order], true_reward[order], true_obs, true_reward, scale)}
+    results = {"oracle": oracle_scores(true_obs, true_reward, scale)}
 
     flat_obs = np.repeat(obs[None], args.draws, 0).reshape(-1, obs.shape[1])
     flat_action = np.repeat(action[None], args.draws, 0).reshape(-1, action.shape[1])

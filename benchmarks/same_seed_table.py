@@ -3,13 +3,13 @@ Several agents' runs at the same seeds, side by side: the deployed return (or an
 ``--every`` env steps, and its mean over ``--window`` (a steadier endpoint than one evaluation), as markdown.
 
 Each ``--rows NAME=PATH`` is one table line per seed, in the order given; ``{seed}`` in PATH stands for the seed, and
-PATH may be a glob: the files it matches, in name order, are one run's segments (a run continued from a checkpoint),
-each adding the steps after the previous one's last. A file is a sweep row (``rows/<cell>.json``), a run's SB3
+PATH may be a glob: the files it matches are one run's segments (a run continued from a checkpoint), each replacing
+the earlier ones' values from its first step on. A file is a sweep row (``rows/<cell>.json``), a run's SB3
 ``evaluations.npz`` (``results`` averaged over episodes) or a run's ``timing.json`` / ``rl_model_timing_<k>_steps.json``,
-so a run still in progress, or stopped, is read where it stands; a window it has not reached to its end is marked
-with the last step it has. ``--metric`` is ``deployed_return`` (rows and evaluations) or a key of the runs' logged
-held-out model errors (``kstep_error_1``, ``reward_kstep_error_5``, ...: rows and timing files); a column shows the
-latest value logged in the ``--every`` steps up to it.
+so a run still in progress, or stopped, is read where it stands; a window it has entered but not reached to its end
+is marked with the last step it has (one it has not entered is left blank). ``--metric`` is ``deployed_return``
+(rows and evaluations) or a key of the runs' logged held-out model errors (``kstep_error_1``, ``reward_kstep_error_5``,
+...: rows and timing files); a column shows the latest value logged in the ``--every`` steps up to it.
 
     python benchmarks/same_seed_table.py --seeds 0 1 \
         --rows "sac-mbpo-do=results/policy/hopper_60k_do/partial/seed{seed}/*/evaluations.npz" \
@@ -48,22 +48,27 @@ def read_curve(path: Path, metric: str = RETURN) -> tuple[np.ndarray, np.ndarray
             raise ValueError(f"{path}: no deployed_return (a timing file has model errors only)")
         return np.asarray(payload["timesteps"]), np.asarray(payload["deployed_return"], dtype=float)
     entries = payload.get("timing", payload).get("kstep_errors") or []
+    logged = sorted({key for entry in entries for key in entry if "kstep_error_" in key})
     entries = [entry for entry in entries if metric in entry]
     if not entries:
-        raise ValueError(f"{path}: no logged {metric}")
+        raise ValueError(f"{path}: no logged {metric}; it has {', '.join(logged) or 'no model errors'}")
     return np.array([entry["timesteps"] for entry in entries]), np.array([entry[metric] for entry in entries], dtype=float)
 
 
 def read_segments(paths: list[Path], metric: str = RETURN) -> tuple[np.ndarray, np.ndarray]:
-    """One run's series from its segments in order, each contributing the steps after the previous ones' last."""
-    steps: list[int] = []
-    values: list[float] = []
-    for path in paths:
-        for step, value in zip(*read_curve(path, metric), strict=True):
-            if not steps or step > steps[-1]:
-                steps.append(int(step))
-                values.append(float(value))
-    return np.array(steps), np.array(values)
+    """
+    One run's series from its segments: in the order of their first step, each replaces what the earlier ones have
+    from its first step on (a run continued from a checkpoint evaluates again after it; the sweep's rows keep the
+    continuation's values, ``sb3_dpc.experiments.cells``).
+    """
+    segments = sorted((read_curve(path, metric) for path in paths), key=lambda curve: curve[0][0] if len(curve[0]) else 0)
+    merged: dict[int, float] = {}
+    for steps, values in segments:
+        if len(steps):
+            merged = {step: value for step, value in merged.items() if step < steps[0]}
+            merged.update(zip(steps.tolist(), values.tolist(), strict=True))
+    ordered = sorted(merged)
+    return np.array(ordered, dtype=int), np.array([merged[step] for step in ordered], dtype=float)
 
 
 def table_line(seed: int, name: str, timesteps: np.ndarray, values: np.ndarray, columns: list[int], window, digits=0) -> str:
@@ -99,6 +104,8 @@ def main() -> None:
         if not sep or not name or "{seed}" not in pattern:
             parser.error(f"--rows takes NAME=PATH with {{seed}} in PATH, got {spec!r}")
         sources.append((name, pattern))
+    if not 0 <= args.window[0] <= args.window[1]:
+        parser.error(f"--window takes FROM TO with 0 <= FROM <= TO, got {args.window[0]} {args.window[1]}")
     if args.every <= 0 or args.last < args.every:
         parser.error(f"--every must be positive and at most --last, got {args.every} and {args.last}")
     digits = args.digits if args.digits is not None else (0 if args.metric == RETURN else 4)

@@ -115,14 +115,20 @@ def test_rollout_spread_scores_a_shifted_and_a_collapsed_model_against_the_truth
     own = script.scores(truth_obs[::-1], truth_reward[::-1], truth_obs, truth_reward, scale)
     assert own["state_mean_se"] == pytest.approx(0.0, abs=1e-12)
     assert own["state_var"] == pytest.approx(3 * 0.25, rel=0.05)  # three dims of variance 1 in units of 2
-    shifted = script.scores(truth_obs + 1.0, truth_reward + 0.5, truth_obs, truth_reward, scale)
-    assert shifted["state_mean_se"] == pytest.approx(3 * 0.25)  # (1 / 2)^2 per dim
+    shifted = script.scores(truth_obs + 2.0, truth_reward + 0.5, truth_obs, truth_reward, scale)
+    assert shifted["state_mean_se"] == pytest.approx(3 * 1.0)  # (2 / 2)^2 per dim
     assert shifted["reward_mean_se"] == pytest.approx(0.25)
     assert shifted["state_var"] == pytest.approx(own["state_var"])
     collapsed = script.scores(np.zeros_like(truth_obs), np.zeros_like(truth_reward), truth_obs, truth_reward, scale)
     assert collapsed["state_var"] == 0.0 and collapsed["reward_var"] == 0.0
     fresh = script.scores(rng.normal(size=truth_obs.shape), truth_reward, truth_obs, truth_reward, scale)
     assert fresh["energy_score"] < collapsed["energy_score"] < shifted["energy_score"]
+    floor = script.oracle_scores(truth_obs, truth_reward, scale)
+    # a perfect model's 400 draws against 400 true ones: 2 var / M per dim, 3 dims of variance 1 / 4 in units of 2
+    assert floor["state_mean_se"] == pytest.approx(3 * 2 * 0.25 / 400, rel=0.3)
+    assert floor["reward_mean_se"] == pytest.approx(2 * 1.0 / 400, rel=0.3)
+    assert floor["state_mean_se"] == pytest.approx(fresh["state_mean_se"], rel=0.3)  # a perfect model is at the floor
+    assert floor["energy_score"] == pytest.approx(fresh["energy_score"], abs=0.02)
 
 
 def test_fit_cost_alternates_the_first_model_and_pairs_each_repeats_fits() -> None:
@@ -152,15 +158,18 @@ def test_same_seed_table_reads_rows_evaluations_and_segments_and_marks_an_unfini
     first, second = tmp_path / "a_1.npz", tmp_path / "a_2.npz"
     np.savez(first, timesteps=np.array([2000, 4000]), results=np.array([[1.0, 3.0], [5.0, 7.0]]))
     np.savez(second, timesteps=np.array([4000, 6000]), results=np.array([[0.0, 0.0], [9.0, 9.0]]))
-    timesteps, returns = table.read_segments([first, second])
-    np.testing.assert_array_equal(timesteps, [2000, 4000, 6000])
-    np.testing.assert_array_equal(returns, [2.0, 6.0, 9.0])  # the second segment's 4000 is the first's
+    for order in ([first, second], [second, first]):  # by first step, not by name
+        timesteps, returns = table.read_segments(order)
+        np.testing.assert_array_equal(timesteps, [2000, 4000, 6000])
+        np.testing.assert_array_equal(returns, [2.0, 0.0, 9.0])  # the continuation's 4000 replaces the first's
     partial = table.table_line(0, "do", timesteps[:2], returns[:2], [2000, 4000, 6000, 8000], (2000, 8000))
-    assert partial == "| 0 | do | 2 | 6 |  |  | 4 (to 4k) |"
+    assert partial == "| 0 | do | 2 | 0 |  |  | 1 (to 4k) |"
     finished = table.table_line(1, "mbpo", *table.read_curve(row), [4000], (4000, 6000))
     assert finished == "| 1 | mbpo | 20 | 25 |"
     steps, values = table.read_curve(row, "kstep_error_1")
     assert table.table_line(1, "mbpo", steps, values, [2500, 5000], (0, 5000), digits=2) == "| 1 | mbpo | 0.50 | 0.25 | 0.38 |"
+    with pytest.raises(ValueError, match="no logged kstep_error_5; it has kstep_error_1"):
+        table.read_curve(row, "kstep_error_5")
     with pytest.raises(ValueError, match="only deployed_return"):
         table.read_curve(first, "kstep_error_1")
     with pytest.raises(ValueError, match="evaluations.npz"):
