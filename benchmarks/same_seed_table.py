@@ -71,6 +71,11 @@ def read_segments(paths: list[Path], metric: str = RETURN) -> tuple[np.ndarray, 
     return np.array(ordered, dtype=int), np.array([merged[step] for step in ordered], dtype=float)
 
 
+def kilo(step: int) -> str:
+    """2500 -> '2.5k'."""
+    return f"{step / 1000:g}k"
+
+
 def table_line(seed: int, name: str, timesteps: np.ndarray, values: np.ndarray, columns: list[int], window, digits=0) -> str:
     spacing = columns[1] - columns[0] if len(columns) > 1 else columns[0]
     cells = []
@@ -81,7 +86,7 @@ def table_line(seed: int, name: str, timesteps: np.ndarray, values: np.ndarray, 
     mean = f"{values[in_window].mean():.{digits}f}" if in_window.any() else ""
     own_spacing = int(np.median(np.diff(timesteps))) if len(timesteps) > 1 else 0
     if in_window.any() and timesteps[-1] + own_spacing <= window[1]:
-        mean += f" (to {timesteps[-1] // 1000}k)"
+        mean += f" (to {kilo(timesteps[-1])})"
     return f"| {seed} | {name} | " + " | ".join(cells + [mean]) + " |"
 
 
@@ -113,8 +118,8 @@ def main() -> None:
     lines = [
         "Command: `python benchmarks/same_seed_table.py " + shlex.join(sys.argv[1:]) + "`",
         "",
-        f"| seed | {args.metric}: algo | " + " | ".join(f"{step // 1000}k" for step in columns)
-        + f" | mean {args.window[0] // 1000}k–{args.window[1] // 1000}k |",
+        f"| seed | {args.metric}: algo | " + " | ".join(kilo(step) for step in columns)
+        + f" | mean {kilo(args.window[0])}–{kilo(args.window[1])} |",
         "|---|---|" + "---|" * (len(columns) + 1),
     ]  # fmt: skip
     for seed in args.seeds:

@@ -164,6 +164,7 @@ def test_same_seed_table_reads_rows_evaluations_and_segments_and_marks_an_unfini
         np.testing.assert_array_equal(returns, [2.0, 0.0, 9.0])  # the continuation's 4000 replaces the first's
     partial = table.table_line(0, "do", timesteps[:2], returns[:2], [2000, 4000, 6000, 8000], (2000, 8000))
     assert partial == "| 0 | do | 2 | 0 |  |  | 1 (to 4k) |"
+    assert table.kilo(2500) == "2.5k" and table.kilo(60000) == "60k"
     finished = table.table_line(1, "mbpo", *table.read_curve(row), [4000], (4000, 6000))
     assert finished == "| 1 | mbpo | 20 | 25 |"
     steps, values = table.read_curve(row, "kstep_error_1")
