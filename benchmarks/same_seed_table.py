@@ -2,23 +2,21 @@
 Several agents' runs at the same seeds, side by side: the deployed return (or an in-run model error) every
 ``--every`` env steps, and its mean over ``--window`` (a steadier endpoint than one evaluation), as markdown.
 
-Each ``--rows NAME=PATH`` is one table line per seed, in the order given; ``{seed}`` in PATH stands for the seed, and
-PATH may be a glob: the files it matches are one run's segments (a run continued from a checkpoint), each replacing
-the earlier ones' values from its first step on. A file is a sweep row (``rows/<cell>.json``), a run's SB3
-``evaluations.npz`` (``results`` averaged over episodes) or a run's ``timing.json`` / ``rl_model_timing_<k>_steps.json``,
-so a run still in progress, or stopped, is read where it stands; a window it has entered but not reached to its end
-is marked with the last step it has (one it has not entered is left blank). ``--metric`` is ``deployed_return``
-(rows and evaluations) or a key of the runs' logged held-out model errors (``kstep_error_1``, ``reward_kstep_error_5``,
-...: rows and timing files); a column shows the latest value logged in the ``--every`` steps up to it.
+Each ``--rows NAME=PATH`` is one table line per seed, in the order given; ``{seed}`` in PATH stands for the seed. A
+file is a sweep row (``rows/<cell>.json``): a finished cell's, or an unfinished one's from a snapshot
+(``python -m sb3_dpc.sweep snapshot``, ``"status": "partial"``), so a run still in progress, or stopped, is read
+where it stands; a window it has entered but not reached to its end is marked with the last step it has (one it has
+not entered is left blank). ``--metric`` is ``deployed_return`` or a key of the runs' logged held-out model errors
+(``kstep_error_1``, ``reward_kstep_error_5``, ...); a column shows the latest value logged in the ``--every`` steps
+up to it.
 
-    python benchmarks/same_seed_table.py --seeds 0 1 \
-        --rows "sac-mbpo-do=results/policy/hopper_60k_do/partial/seed{seed}/*/evaluations.npz" \
-        --rows "sac-mbpo=results/policy/hopper_60k/sweep/rows/ConfoundedHopper-v0-sac-mbpo-seed{seed}.json" \
-        --out results/policy/hopper_60k_do/same_seed.md
+    python -m sb3_dpc.sweep snapshot --out /work/logs/hopdo_s0 --to /tmp/hopdo_s0
+    python benchmarks/same_seed_table.py --seeds 0 \
+        --rows "sac-mbpo-do=/tmp/hopdo_s{seed}/rows/ConfoundedHopper-v0-sac-mbpo-do-seed{seed}.json" \
+        --rows "sac-mbpo=results/policy/hopper_60k/sweep/rows/ConfoundedHopper-v0-sac-mbpo-seed{seed}.json"
 """
 
 import argparse
-import glob
 import json
 import shlex
 import sys
@@ -26,49 +24,29 @@ from pathlib import Path
 
 import numpy as np
 
+from sb3_dpc.experiments.aggregate import error_keys
 from sb3_dpc.utils import atomic_write_text
 
 RETURN = "deployed_return"
 
 
 def read_curve(path: Path, metric: str = RETURN) -> tuple[np.ndarray, np.ndarray]:
-    """(timesteps, values) of ``metric`` in a sweep row JSON, an ``evaluations.npz`` or a run's timing JSON."""
-    if path.suffix == ".npz":
-        if metric != RETURN:
-            raise ValueError(f"{path}: an evaluations.npz has only {RETURN}, not {metric}")
-        with np.load(path) as data:
-            return data["timesteps"], data["results"].mean(axis=1)
+    """(timesteps, values) of ``metric`` in a sweep row (finished or partial)."""
     if path.suffix != ".json":
-        raise ValueError(
-            f"{path}: expected a sweep row or timing (.json) or an evaluations.npz, got {path.suffix or 'no suffix'}"
-        )
-    payload = json.loads(path.read_text())
+        raise ValueError(f"{path}: expected a sweep row (rows/<cell>.json), got {path.suffix or 'no suffix'}")
+    row = json.loads(path.read_text())
+    if row.get("kind") != "train" or row.get("status") not in ("done", "partial"):
+        raise ValueError(f"{path}: not a done or partial training row (kind {row.get('kind')}, status {row.get('status')})")
     if metric == RETURN:
-        if "deployed_return" not in payload:
-            raise ValueError(f"{path}: no deployed_return (a timing file has model errors only)")
-        return np.asarray(payload["timesteps"]), np.asarray(payload["deployed_return"], dtype=float)
-    entries = payload.get("timing", payload).get("kstep_errors") or []
-    logged = sorted({key for entry in entries for key in entry if "kstep_error_" in key})
+        if RETURN not in row:
+            raise ValueError(f"{path}: no deployed_return (the run has no evaluations yet)")
+        return np.asarray(row["timesteps"]), np.asarray(row[RETURN], dtype=float)
+    entries = row.get("timing", {}).get("kstep_errors") or []
+    logged = error_keys([entries])
     entries = [entry for entry in entries if metric in entry]
     if not entries:
         raise ValueError(f"{path}: no logged {metric}; it has {', '.join(logged) or 'no model errors'}")
     return np.array([entry["timesteps"] for entry in entries]), np.array([entry[metric] for entry in entries], dtype=float)
-
-
-def read_segments(paths: list[Path], metric: str = RETURN) -> tuple[np.ndarray, np.ndarray]:
-    """
-    One run's series from its segments: in the order of their first step, each replaces what the earlier ones have
-    from its first step on (a run continued from a checkpoint evaluates again after it; the sweep's rows keep the
-    continuation's values, ``sb3_dpc.experiments.cells``).
-    """
-    segments = sorted((read_curve(path, metric) for path in paths), key=lambda curve: curve[0][0] if len(curve[0]) else 0)
-    merged: dict[int, float] = {}
-    for steps, values in segments:
-        if len(steps):
-            merged = {step: value for step, value in merged.items() if step < steps[0]}
-            merged.update(zip(steps.tolist(), values.tolist(), strict=True))
-    ordered = sorted(merged)
-    return np.array(ordered, dtype=int), np.array([merged[step] for step in ordered], dtype=float)
 
 
 def kilo(step: int) -> str:
@@ -124,11 +102,11 @@ def main() -> None:
     ]  # fmt: skip
     for seed in args.seeds:
         for name, pattern in sources:
-            paths = [Path(path) for path in sorted(glob.glob(pattern.format(seed=seed)))]
-            if not paths:
-                parser.error(f"--rows {name}: no file matches {pattern.format(seed=seed)} for seed {seed}")
+            path = Path(pattern.format(seed=seed))
+            if not path.exists():
+                parser.error(f"--rows {name}: no file {path} for seed {seed}")
             try:
-                series = read_segments(paths, args.metric)
+                series = read_curve(path, args.metric)
             except ValueError as error:
                 parser.error(f"--rows {name}: {error}")
             lines.append(table_line(seed, name, *series, columns, args.window, digits))

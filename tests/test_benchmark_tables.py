@@ -148,22 +148,19 @@ def test_fit_cost_alternates_the_first_model_and_pairs_each_repeats_fits() -> No
     assert ratios == pytest.approx([1.2, 1.5, 1.1])
 
 
-def test_same_seed_table_reads_rows_evaluations_and_segments_and_marks_an_unfinished_window(tmp_path: Path) -> None:
+def test_same_seed_table_reads_done_and_partial_rows_and_marks_an_unfinished_window(tmp_path: Path) -> None:
     table = _load_script("same_seed_table")
-    row = tmp_path / "row.json"
+    row, partial = tmp_path / "row.json", tmp_path / "partial.json"
     errors = [{"timesteps": 2250, "kstep_error_1": 0.5}, {"timesteps": 4750, "kstep_error_1": 0.25}]
     row.write_text(json.dumps({
-        "timesteps": [2000, 4000, 6000], "deployed_return": [10.0, 20.0, 30.0], "timing": {"kstep_errors": errors}
+        "kind": "train", "status": "done", "timesteps": [2000, 4000, 6000], "deployed_return": [10.0, 20.0, 30.0],
+        "timing": {"kstep_errors": errors},
     }))  # fmt: skip
-    first, second = tmp_path / "a_1.npz", tmp_path / "a_2.npz"
-    np.savez(first, timesteps=np.array([2000, 4000]), results=np.array([[1.0, 3.0], [5.0, 7.0]]))
-    np.savez(second, timesteps=np.array([4000, 6000]), results=np.array([[0.0, 0.0], [9.0, 9.0]]))
-    for order in ([first, second], [second, first]):  # by first step, not by name
-        timesteps, returns = table.read_segments(order)
-        np.testing.assert_array_equal(timesteps, [2000, 4000, 6000])
-        np.testing.assert_array_equal(returns, [2.0, 0.0, 9.0])  # the continuation's 4000 replaces the first's
-    partial = table.table_line(0, "do", timesteps[:2], returns[:2], [2000, 4000, 6000, 8000], (2000, 8000))
-    assert partial == "| 0 | do | 2 | 0 |  |  | 1 (to 4k) |"
+    so_far = {"kind": "train", "status": "partial", "timesteps": [2000, 4000], "deployed_return": [2.0, 0.0]}
+    partial.write_text(json.dumps(so_far))
+    timesteps, returns = table.read_curve(partial)
+    line = table.table_line(0, "do", timesteps, returns, [2000, 4000, 6000, 8000], (2000, 8000))
+    assert line == "| 0 | do | 2 | 0 |  |  | 1 (to 4k) |"
     assert table.kilo(2500) == "2.5k" and table.kilo(60000) == "60k"
     finished = table.table_line(1, "mbpo", *table.read_curve(row), [4000], (4000, 6000))
     assert finished == "| 1 | mbpo | 20 | 25 |"
@@ -171,7 +168,11 @@ def test_same_seed_table_reads_rows_evaluations_and_segments_and_marks_an_unfini
     assert table.table_line(1, "mbpo", steps, values, [2500, 5000], (0, 5000), digits=2) == "| 1 | mbpo | 0.50 | 0.25 | 0.38 |"
     with pytest.raises(ValueError, match="no logged kstep_error_5; it has kstep_error_1"):
         table.read_curve(row, "kstep_error_5")
-    with pytest.raises(ValueError, match="only deployed_return"):
-        table.read_curve(first, "kstep_error_1")
-    with pytest.raises(ValueError, match="evaluations.npz"):
-        table.read_curve(tmp_path / "monitor.csv")
+    with pytest.raises(ValueError, match="no logged kstep_error_1; it has no model errors"):
+        table.read_curve(partial, "kstep_error_1")
+    failed = tmp_path / "failed.json"
+    failed.write_text(json.dumps({"kind": "train", "status": "failed", "error": "RuntimeError: x"}))
+    with pytest.raises(ValueError, match="not a done or partial training row"):
+        table.read_curve(failed)
+    with pytest.raises(ValueError, match=r"expected a sweep row \(rows/<cell>.json\), got .npz"):
+        table.read_curve(tmp_path / "evaluations.npz")

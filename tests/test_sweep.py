@@ -13,10 +13,11 @@ from terminal import run_in_terminal
 from sb3_dpc import utils
 from sb3_dpc.algos import SACDPC
 from sb3_dpc.experiments import aggregate
-from sb3_dpc.experiments.cells import COMPLETE_FILE, Cell, execute_cell, resume_point, run_chain
+from sb3_dpc.experiments.cells import COMPLETE_FILE, Cell, execute_cell, resume_point, row_so_far, run_chain
 from sb3_dpc.experiments.grid import checkpoint_flags, flow_value, model_error_cells, train_cells
 from sb3_dpc.experiments.replace import run_settings
 from sb3_dpc.experiments.report import write_report
+from sb3_dpc.experiments.snapshot import snapshot
 from sb3_dpc.experiments.sweep import GRID_FILE, read_rows, run_sweep
 from sb3_dpc.experiments.sweep_cli import grid_cells, make_parser
 from sb3_dpc.experiments.sweep_cli import main as sweep_main
@@ -164,6 +165,7 @@ def test_sweep_cli_refuses_bad_input_in_one_line(tmp_path, capsys) -> None:
         ),
         (["model-error", "--task", "Linear", "--seeds", "0"], "--seeds: must be an integer >= 1, got 0"),
         (["model-error", "--task", "Linear", "--threads", "0"], "--threads: must be an integer >= 1, got 0"),
+        (["snapshot", "--to", str(tmp_path / "so_far")], "is not a sweep folder (it needs grid.json"),
     ):
         with pytest.raises(SystemExit) as exit_:
             sweep_main([*argv, "--out", str(tmp_path / "out")])
@@ -602,8 +604,26 @@ def test_interrupted_cell_with_checkpoints_continues_from_its_latest(tmp_path, m
         return evaluate(self)
 
     monkeypatch.setattr(AtomicEvalCallback, "_on_step", killed_after_550)
-    assert execute_cell(cell, tmp_path)["status"] == "failed"
+    sweep = tmp_path / "sweep"
+    (killed,) = run_sweep([cell], sweep, workers=1, progress=False)
+    assert killed["status"] == "failed"
     monkeypatch.undo()
+    # where it stands: its evaluations, the timing of its latest checkpoint, the failed attempt's error
+    (partial,) = snapshot(sweep, tmp_path / "so_far")
+    assert partial["status"] == "partial" and partial["timesteps"] == [200, 400] and partial["trained_to"] == 500
+    assert partial["timing"]["n_timesteps"] == 500 and partial["last_error"] == killed["error"]
+    assert read_rows(tmp_path / "so_far") == [partial] and (tmp_path / "so_far" / GRID_FILE).read_text()
+    report = write_report(tmp_path / "so_far", command="python -m sb3_dpc.report so_far")
+    assert f"- {cell.cell_id}: unfinished: trained to 500 env steps" in (tmp_path / "so_far/report/report.md").read_text()
+    assert [path.name for path in report] == ["report.json", "report.md"]
+    with pytest.raises(ValueError, match="must go outside the sweep"):
+        snapshot(sweep, sweep / "so_far")
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / GRID_FILE).write_text(json.dumps({"command": "another", "cells": []}))
+    with pytest.raises(ValueError, match="holds another grid"):
+        snapshot(sweep, tmp_path / "other")
+    (sweep / "cells").rename(tmp_path / "cells")  # the cell's folder where execute_cell below has it
+    (sweep / "rows" / f"{cell.cell_id}.json").unlink()
     folder = tmp_path / "cells" / cell.cell_id
     (first,) = run_chain(folder)
     assert first.checkpoints() == [100, 200, 300, 400, 500]
@@ -678,12 +698,24 @@ def test_interrupted_cell_with_checkpoints_continues_from_its_latest(tmp_path, m
     assert agent.replay_buffer.size() == 499 + 100
     # stopped after its run finished but before its row was written: the row is built, nothing trains again
     (folder / COMPLETE_FILE).unlink()
+    so_far = row_so_far(cell, tmp_path)
+    assert so_far["status"] == "partial" and so_far["trained_to"] == 600
+    assert so_far["timesteps"] == row["timesteps"] and so_far["timing"] == timing
+    # a continued run that has saved nothing yet: the chain's timing to the checkpoint it continued from
+    unsaved = [second.timing_file, second.checkpoint_file(600, "timing_", "json")]
+    for path in unsaved:
+        path.rename(path.with_suffix(".away"))
+    so_far = row_so_far(cell, tmp_path)
+    assert so_far["timing"] == first_timing and so_far["timesteps"] == row["timesteps"] and so_far["trained_to"] == 600
+    for path in unsaved:
+        path.with_suffix(".away").rename(path)
     (again,) = run_sweep([cell], tmp_path, workers=1, progress=False)
     assert again["continued_from"] == 600 and again["timesteps"] == row["timesteps"] and again["timing"] == timing
     assert [run.path.name for run in run_chain(folder)] == [f"{LINEAR}_1", f"{LINEAR}_2"]
     # a finished cell is not continued again
     assert run_sweep([cell], tmp_path, workers=1, progress=False)[0]["cell_seconds"] == again["cell_seconds"]
     assert f"skip {cell.cell_id}" in (tmp_path / "sweep.log").read_text()
+    assert snapshot(tmp_path, tmp_path.parent / f"{tmp_path.name}_so_far") == [again]  # a finished cell: its row
 
 
 def test_ctrl_c_in_a_continued_run_reports_the_absolute_step(tmp_path, monkeypatch) -> None:

@@ -108,15 +108,18 @@ class Group(NamedTuple):
 
 def group_rows(rows: Sequence[dict[str, Any]]) -> tuple[list[Group], list[dict[str, Any]]]:
     """
-    The done training rows with evaluations, grouped by (env, variant) and algo (seed order); and the rows left out
-    (failed cells, runs without evaluations, other kinds), each with the reason in ``"left_out"``.
+    The done training rows with evaluations, grouped by (env, variant) and algo (seed order); and the training rows
+    left out (failed cells, a snapshot's unfinished ones, runs without evaluations), each with the reason in
+    ``"left_out"``.
     """
     groups: dict[tuple[str, str], dict[str, list[dict[str, Any]]]] = defaultdict(lambda: defaultdict(list))
     left_out = []
     for row in rows:
         if row.get("kind") != "train":
             continue
-        if row["status"] != "done":
+        if row["status"] == "partial":  # a snapshot's unfinished cell (sb3_dpc.experiments.snapshot)
+            left_out.append({**row, "left_out": f"unfinished: trained to {row['trained_to']} env steps"})
+        elif row["status"] != "done":
             left_out.append({**row, "left_out": f"failed: {row.get('error', '')}"})
         elif "final_deployed_return" not in row:
             left_out.append({**row, "left_out": "no evaluations (run with --eval-freq -1)"})
@@ -241,7 +244,7 @@ def in_run_model_errors(group: Group, steps: Sequence[int] = IN_RUN_ERROR_STEPS)
     out = []
     for algo, runs in group.runs.items():
         series = [row.get("timing", {}).get("kstep_errors") or [] for row in runs]
-        keys = _error_keys(series)
+        keys = error_keys(series)
         for target in steps:
             nearest = [min(run, key=lambda entry: abs(entry["timesteps"] - target)) for run in series if run]
             picked = [entry for entry in nearest if abs(entry["timesteps"] - target) <= max(0.1 * target, 500)]
@@ -261,7 +264,7 @@ def error_key_order(key: str) -> tuple[bool, bool, int]:
     return key.startswith("reference_"), "reward_" in key, int(key.rsplit("_", 1)[1])
 
 
-def _error_keys(series: list[list[dict[str, Any]]]) -> list[str]:
+def error_keys(series: list[list[dict[str, Any]]]) -> list[str]:
     """The logged ``*kstep_error_<k>`` keys (state and reward, :func:`error_key_order`)."""
     return sorted({key for run in series for entry in run for key in entry if "kstep_error_" in key}, key=error_key_order)
 
@@ -282,7 +285,7 @@ def in_run_error_means(group: Group, start: int = IN_RUN_MEAN_FROM) -> list[dict
         series = [
             [entry for entry in row.get("timing", {}).get("kstep_errors") or [] if entry["timesteps"] >= start] for row in runs
         ]
-        for key in _error_keys(series):
+        for key in error_keys(series):
             per_seed = {row["seed"]: [e[key] for e in run if key in e] for row, run in zip(runs, series, strict=True)}
             per_seed = {seed: float(np.mean(values)) for seed, values in per_seed.items() if values}
             counts = [sum(key in e for e in run) for run in series]

@@ -234,16 +234,10 @@ _ADDED_TIMING = ("wall_seconds", "n_timesteps", "model_fit_seconds", "rollout_se
                  "model_fits", "skipped_fits")  # fmt: skip
 
 
-def _chain_results(runs: list[RunFolder], last_timing: dict[str, Any]) -> dict[str, Any]:
-    """
-    The evaluations and the timing of a chain of runs: each run's up to the checkpoint the next one continued from
-    (its ``rl_model_timing_<k>_steps.json`` there), the last run's whole (its ``timing.json``); one run: its own.
-    """
+def _chain_evaluations(runs: list[RunFolder]) -> dict[str, Any]:
+    """The deployed returns of a chain of runs: each run's up to the step the next one continued from, the last run's
+    all (``timesteps``, ``deployed_return``, ``final_deployed_return``; empty without evaluations)."""
     starts = [_start_step(run) for run in runs]
-    timings = [
-        json.loads(run.checkpoint_file(end, "timing_", "json").read_text()) for run, end in zip(runs, starts[1:], strict=False)
-    ]
-    timings.append(last_timing)
     steps: list[int] = []
     returns: list[float] = []
     for run, start, end in zip(runs, starts, [*starts[1:], None], strict=True):
@@ -254,12 +248,21 @@ def _chain_results(runs: list[RunFolder], last_timing: dict[str, Any]) -> dict[s
                 if start < step and (end is None or step <= end):
                     steps.append(int(step))
                     returns.append(float(value))
-    result: dict[str, Any] = {}
-    if steps:
-        result.update(timesteps=steps, deployed_return=returns, final_deployed_return=returns[-1])
+    return dict(timesteps=steps, deployed_return=returns, final_deployed_return=returns[-1]) if steps else {}
+
+
+def _chain_timing(runs: list[RunFolder], last_timing: dict[str, Any]) -> dict[str, Any]:
+    """
+    The timing of a chain of runs: each run's up to the checkpoint the next one continued from (its
+    ``rl_model_timing_<k>_steps.json`` there) and ``last_timing`` for the last run; one run: ``last_timing``.
+    """
     if len(runs) == 1:
-        result["timing"] = last_timing
-        return result
+        return last_timing
+    starts = [_start_step(run) for run in runs]
+    timings = [
+        json.loads(run.checkpoint_file(end, "timing_", "json").read_text()) for run, end in zip(runs, starts[1:], strict=False)
+    ]
+    timings.append(last_timing)
     timing: dict[str, Any] = {key: sum(t[key] for t in timings) for key in _ADDED_TIMING if key in last_timing}
     if "kstep_errors" in last_timing:
         timing["kstep_errors"] = [entry for t in timings for entry in t["kstep_errors"]]
@@ -268,8 +271,60 @@ def _chain_results(runs: list[RunFolder], last_timing: dict[str, Any]) -> dict[s
          "machine": t.get("machine")}
         for run, start, t in zip(runs, starts, timings, strict=True)
     ]  # fmt: skip
-    result["timing"] = timing
-    return result
+    return timing
+
+
+def _chain_results(runs: list[RunFolder], last_timing: dict[str, Any]) -> dict[str, Any]:
+    """The evaluations and the timing of a chain of runs whose last run's timing is ``last_timing``."""
+    return {**_chain_evaluations(runs), "timing": _chain_timing(runs, last_timing)}
+
+
+def _latest_timing(run: RunFolder) -> dict[str, Any] | None:
+    """A run's latest timing: its ``timing.json`` (finished or stopped), else its latest checkpoint's; ``None``: none."""
+    if run.timing_file.exists():
+        return json.loads(run.timing_file.read_text())
+    timed = [steps for steps in run.checkpoints() if run.checkpoint_file(steps, "timing_", "json").exists()]
+    return json.loads(run.checkpoint_file(timed[-1], "timing_", "json").read_text()) if timed else None
+
+
+def row_so_far(cell: Cell, sweep_folder: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """
+    The row of a training cell where it stands, finished or not: its finished row (``complete.json``), else a row
+    with ``status: "partial"`` read from its run folders while they train or after they stopped: every evaluation its
+    runs logged (merged as a finished chain is, :func:`_chain_evaluations`), the timing to the latest one saved
+    (``timing.json``, else the latest checkpoint's; a run killed before its first checkpoint adds nothing), and
+    ``trained_to``, the latest env step either shows; ``None`` when the cell has no run folder yet.
+
+    :raises ValueError: not a training cell
+    """
+    if cell.kind != "train":
+        raise ValueError(f"only a training cell has a row so far, {cell.cell_id} is a {cell.kind} cell")
+    row = completed_row(sweep_folder, cell.cell_id)
+    if row is not None:
+        return row
+    folder = cell_folder(sweep_folder, cell.cell_id)
+    runs = [run for run in run_chain(folder) if run.config_file.exists()] if folder.exists() else []
+    if not runs:
+        return None
+    row = {
+        "cell": cell.cell_id, "kind": cell.kind, **cell.labels, "status": "partial",
+        "run": str(runs[-1].path.relative_to(folder.parent.parent)),
+        "command": "python -m sb3_dpc.run " + shlex.join(train_command(cell, folder)),
+    }  # fmt: skip
+    if len(runs) > 1:
+        row["continued_with"] = [run.command_file.read_text().strip() for run in runs[1:]]
+    row.update(_chain_evaluations(runs))
+    trained_to = row["timesteps"][-1] if "timesteps" in row else 0
+    last_timing = _latest_timing(runs[-1])
+    timed = runs
+    if last_timing is None and len(runs) > 1:  # the last run has saved nothing yet: the chain to where it continued
+        timed, start = runs[:-1], _start_step(runs[-1])
+        last_timing = json.loads(timed[-1].checkpoint_file(start, "timing_", "json").read_text())
+    if last_timing is not None:
+        row["timing"] = _chain_timing(timed, last_timing)
+        trained_to = max(trained_to, _start_step(timed[-1]) + last_timing["n_timesteps"])
+    row["trained_to"] = trained_to
+    return row
 
 
 def _run_model_error(cell: Cell) -> dict[str, Any]:

@@ -11,6 +11,11 @@ cell's folder); each model-error cell is the ``python -m sb3_dpc.model_error`` g
 seed. Embedded local Ray on the machine's cores by default; ``--address`` joins a running cluster
 (``ray start --head`` prints the address); ``--workers 1`` runs in this process without Ray. Re-running the same
 command skips the finished cells. Exit status 0 when every cell is done, 1 when some failed, 2 on bad input.
+
+    python -m sb3_dpc.sweep snapshot --out results/sweeps/linear --to results/sweeps/linear_so_far
+
+writes where a sweep stands, while it runs or after it stopped: its grid and a row per started cell, an unfinished
+training cell's row so far (``"status": "partial"``) among them (:mod:`sb3_dpc.experiments.snapshot`).
 """
 
 import argparse
@@ -22,6 +27,7 @@ from sb3_dpc.cli import OneLineArgumentParser, int_at_least, positive_int
 from sb3_dpc.envs.confounding import CONFOUNDING_STRUCTURES
 from sb3_dpc.experiments.cells import Cell
 from sb3_dpc.experiments.grid import checkpoint_flags, model_error_cells, train_cells
+from sb3_dpc.experiments.snapshot import snapshot
 from sb3_dpc.experiments.sweep import run_sweep
 from sb3_dpc.hyperparams import PRESETS
 from sb3_dpc.model_error import add_benchmark_arguments, benchmark_kwargs
@@ -43,7 +49,7 @@ def _sweep_options() -> argparse.ArgumentParser:
 
 
 def make_parser() -> argparse.ArgumentParser:
-    """The ``python -m sb3_dpc.sweep`` parser (subcommands ``train`` and ``model-error``)."""
+    """The ``python -m sb3_dpc.sweep`` parser (subcommands ``train``, ``model-error`` and ``snapshot``)."""
     parser = OneLineArgumentParser(
         prog="sb3_dpc.sweep", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -73,7 +79,21 @@ def make_parser() -> argparse.ArgumentParser:
         "model-error", parents=[options], help="task × confounding × seed cells of python -m sb3_dpc.model_error"
     )
     add_benchmark_arguments(model_error)
+    snapshot = commands.add_parser(
+        "snapshot", help="where a sweep stands: its grid and a row per started cell (unfinished ones so far)"
+    )
+    snapshot.add_argument("--out", required=True, help="the sweep's results folder")
+    snapshot.add_argument("--to", required=True, help="the snapshot's folder (outside the sweep; an earlier one is updated)")
     return parser
+
+
+def _snapshot(args: argparse.Namespace) -> int:
+    rows = snapshot(args.out, args.to)
+    partial = [row for row in rows if row["status"] == "partial"]
+    print(f"{len(rows)} rows in {args.to}/rows/, {len(partial)} of them of unfinished cells")
+    for row in partial:
+        print(f"unfinished: {row['cell']}: trained to {row['trained_to']} env steps")
+    return 0
 
 
 def grid_cells(args: argparse.Namespace) -> list[Cell]:
@@ -101,6 +121,11 @@ def grid_cells(args: argparse.Namespace) -> list[Cell]:
 def main(argv: list[str] | None = None) -> int:
     parser = make_parser()
     args = parser.parse_args(argv)
+    if args.kind == "snapshot":
+        try:
+            return _snapshot(args)
+        except ValueError as error:
+            parser.error(str(error))
     command = "python -m sb3_dpc.sweep " + shlex.join(sys.argv[1:] if argv is None else argv)
     try:
         cells = grid_cells(args)
