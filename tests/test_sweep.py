@@ -18,7 +18,7 @@ from sb3_dpc.experiments.grid import checkpoint_flags, flow_value, model_error_c
 from sb3_dpc.experiments.replace import run_settings
 from sb3_dpc.experiments.report import write_report
 from sb3_dpc.experiments.snapshot import snapshot
-from sb3_dpc.experiments.sweep import GRID_FILE, read_rows, run_sweep
+from sb3_dpc.experiments.sweep import GRID_FILE, read_grid, read_rows, run_sweep
 from sb3_dpc.experiments.sweep_cli import grid_cells, make_parser
 from sb3_dpc.experiments.sweep_cli import main as sweep_main
 from sb3_dpc.model_error import run_benchmark
@@ -263,6 +263,18 @@ def _model_error_sweep(folder, command: str, models: dict[str, float], seeds=(0,
         row = {"cell": cell, "kind": "model_error", "status": "done", "rows": rows}
         (folder / "rows" / f"{cell}.json").write_text(json.dumps(row))
     (folder / GRID_FILE).write_text(json.dumps({"command": command, "cells": cells}))
+
+
+def test_snapshot_of_model_error_cells_keeps_their_rows_and_a_finished_cells_complete_json(tmp_path) -> None:
+    sweep = tmp_path / "sweep"
+    _model_error_sweep(sweep, "python -m sb3_dpc.sweep model-error", {"naive": 1.0, "dpc": 0.5})
+    finished = sweep / "rows" / "Linear-paper-seed1.json"
+    marker = sweep / "cells" / "Linear-paper-seed1" / COMPLETE_FILE  # stopped after the cell, before its row
+    marker.parent.mkdir(parents=True)
+    finished.rename(marker)
+    rows = snapshot(sweep, tmp_path / "so_far")
+    assert [row["cell"] for row in rows] == ["Linear-paper-seed0", "Linear-paper-seed1"]
+    assert rows[1] == json.loads(marker.read_text()) and read_rows(tmp_path / "so_far") == rows
 
 
 def test_report_replaces_a_models_rows_from_a_later_sweep(tmp_path) -> None:
@@ -591,7 +603,7 @@ def test_sweep_cli_exit_status_1_when_a_cell_failed(tmp_path, capsys, monkeypatc
     assert out.startswith("0 of 1 cells done") and f"failed: {LINEAR}-sac-seed0: FloatingPointError: the run diverged" in out
 
 
-def test_interrupted_cell_with_checkpoints_continues_from_its_latest(tmp_path, monkeypatch) -> None:
+def test_interrupted_cell_with_checkpoints_continues_from_its_latest(tmp_path, monkeypatch, capsys) -> None:
     (cell,) = train_cells(
         ["Linear"], ["sac-dpc"], [0], params=TINY, algo_params={"sac-dpc": {**TINY_MODEL_BASED, "kstep_eval_freq": 2}},
         preset="cpu", n_timesteps=600, eval_freq=200, eval_episodes=1, run_flags=["--verbose", "0", *checkpoint_flags(100)],
@@ -609,19 +621,31 @@ def test_interrupted_cell_with_checkpoints_continues_from_its_latest(tmp_path, m
     assert killed["status"] == "failed"
     monkeypatch.undo()
     # where it stands: its evaluations, the timing of its latest checkpoint, the failed attempt's error
-    (partial,) = snapshot(sweep, tmp_path / "so_far")
+    so_far = tmp_path / "so_far"
+    (partial,) = snapshot(sweep, so_far)
     assert partial["status"] == "partial" and partial["timesteps"] == [200, 400] and partial["trained_to"] == 500
     assert partial["timing"]["n_timesteps"] == 500 and partial["last_error"] == killed["error"]
-    assert read_rows(tmp_path / "so_far") == [partial] and (tmp_path / "so_far" / GRID_FILE).read_text()
+    assert read_rows(so_far) == [partial] and read_grid(so_far) == read_grid(sweep)
+    (so_far / "rows" / "gone-seed9.json").write_text("{}")  # an earlier snapshot's row of a cell with none now
+    assert sweep_main(["snapshot", "--out", str(sweep), "--to", str(so_far)]) == 0  # brings the snapshot up to date
+    assert capsys.readouterr().out.endswith(f"unfinished: {cell.cell_id}: trained to 500 env steps\n")
+    assert read_rows(so_far) == [partial]
     report = write_report(tmp_path / "so_far", command="python -m sb3_dpc.report so_far")
     assert f"- {cell.cell_id}: unfinished: trained to 500 env steps" in (tmp_path / "so_far/report/report.md").read_text()
     assert [path.name for path in report] == ["report.json", "report.md"]
-    with pytest.raises(ValueError, match="must go outside the sweep"):
+    with pytest.raises(ValueError, match="must be outside the sweep"):
         snapshot(sweep, sweep / "so_far")
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / GRID_FILE).write_text(json.dumps({"command": "another", "cells": []}))
     with pytest.raises(ValueError, match="holds another grid"):
         snapshot(sweep, tmp_path / "other")
+    (tmp_path / "a_sweep").mkdir()
+    (tmp_path / "a_sweep" / "sweep.log").write_text("")
+    with pytest.raises(ValueError, match="is a sweep folder"):
+        snapshot(sweep, tmp_path / "a_sweep")  # a sweep's rows are not a snapshot's to overwrite
+    (tmp_path / "a_file").write_text("")
+    with pytest.raises(ValueError, match="must be a folder"):
+        snapshot(sweep, tmp_path / "a_file")
     (sweep / "cells").rename(tmp_path / "cells")  # the cell's folder where execute_cell below has it
     (sweep / "rows" / f"{cell.cell_id}.json").unlink()
     folder = tmp_path / "cells" / cell.cell_id
@@ -701,10 +725,17 @@ def test_interrupted_cell_with_checkpoints_continues_from_its_latest(tmp_path, m
     so_far = row_so_far(cell, tmp_path)
     assert so_far["status"] == "partial" and so_far["trained_to"] == 600
     assert so_far["timesteps"] == row["timesteps"] and so_far["timing"] == timing
-    # a continued run that has saved nothing yet: the chain's timing to the checkpoint it continued from
+    # a continued run still training: the chain's timing to its latest checkpoint
     unsaved = [second.timing_file, second.checkpoint_file(600, "timing_", "json")]
-    for path in unsaved:
-        path.rename(path.with_suffix(".away"))
+    unsaved[0].rename(unsaved[0].with_suffix(".away"))
+    so_far = row_so_far(cell, tmp_path)
+    assert [(s["from"], s["to"]) for s in so_far["timing"]["segments"]] == [(0, 500), (500, 600)]
+    at_600 = json.loads(unsaved[1].read_text())
+    assert so_far["timing"]["kstep_errors"] == first_timing["kstep_errors"] + at_600["kstep_errors"]
+    assert so_far["timing"]["wall_seconds"] == pytest.approx(first_timing["wall_seconds"] + at_600["wall_seconds"])
+    assert so_far["trained_to"] == 600
+    # one that has saved nothing yet: the chain's timing to the checkpoint it continued from
+    unsaved[1].rename(unsaved[1].with_suffix(".away"))
     so_far = row_so_far(cell, tmp_path)
     assert so_far["timing"] == first_timing and so_far["timesteps"] == row["timesteps"] and so_far["trained_to"] == 600
     for path in unsaved:
@@ -715,7 +746,7 @@ def test_interrupted_cell_with_checkpoints_continues_from_its_latest(tmp_path, m
     # a finished cell is not continued again
     assert run_sweep([cell], tmp_path, workers=1, progress=False)[0]["cell_seconds"] == again["cell_seconds"]
     assert f"skip {cell.cell_id}" in (tmp_path / "sweep.log").read_text()
-    assert snapshot(tmp_path, tmp_path.parent / f"{tmp_path.name}_so_far") == [again]  # a finished cell: its row
+    assert row_so_far(cell, tmp_path) == again  # a finished cell: its row
 
 
 def test_ctrl_c_in_a_continued_run_reports_the_absolute_step(tmp_path, monkeypatch) -> None:

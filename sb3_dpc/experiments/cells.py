@@ -290,10 +290,11 @@ def _latest_timing(run: RunFolder) -> dict[str, Any] | None:
 def row_so_far(cell: Cell, sweep_folder: str | os.PathLike[str]) -> dict[str, Any] | None:
     """
     The row of a training cell where it stands, finished or not: its finished row (``complete.json``), else a row
-    with ``status: "partial"`` read from its run folders while they train or after they stopped: every evaluation its
-    runs logged (merged as a finished chain is, :func:`_chain_evaluations`), the timing to the latest one saved
-    (``timing.json``, else the latest checkpoint's; a run killed before its first checkpoint adds nothing), and
-    ``trained_to``, the latest env step either shows; ``None`` when the cell has no run folder yet.
+    with ``status: "partial"`` read from its run folders while they train or after they stopped: their evaluations
+    (each run's up to the step the next one continued from, :func:`_chain_evaluations`), the timing to the latest one
+    saved (``timing.json`` of a stopped or finished run, else the latest checkpoint's; a run killed before its first
+    checkpoint adds nothing), and ``trained_to``, the latest env step either shows; ``None`` when the cell has no run
+    folder yet.
 
     :raises ValueError: not a training cell
     """
@@ -303,7 +304,7 @@ def row_so_far(cell: Cell, sweep_folder: str | os.PathLike[str]) -> dict[str, An
     if row is not None:
         return row
     folder = cell_folder(sweep_folder, cell.cell_id)
-    runs = [run for run in run_chain(folder) if run.config_file.exists()] if folder.exists() else []
+    runs = [run for run in run_chain(folder) if run.command_file.exists()] if folder.exists() else []  # written last
     if not runs:
         return None
     row = {
