@@ -219,14 +219,18 @@ def _run_training(cell: Cell, folder: Path, resume: tuple[RunFolder, int] | None
     if not _finished(runs[-1]):  # Ctrl-C inside the run: the run saved its agent, the cell is not finished
         stopped = _start_step(runs[-1]) + timing["n_timesteps"]  # a continued run's timing counts its own steps
         raise KeyboardInterrupt(f"{runs[-1].path} stopped at step {stopped} of {_planned_end(runs[-1])}")
-    result: dict[str, Any] = {
+    return {**_run_names(cell, folder, runs), **_chain_results(runs, timing)}
+
+
+def _run_names(cell: Cell, folder: Path, runs: list[RunFolder]) -> dict[str, Any]:
+    """A training row's ``run`` (the chain's last run folder), ``command`` and, for a chain, ``continued_with``."""
+    names: dict[str, Any] = {
         "run": str(runs[-1].path.relative_to(folder.parent.parent)),
         "command": "python -m sb3_dpc.run " + shlex.join(train_command(cell, folder)),
     }
     if len(runs) > 1:
-        result["continued_with"] = [run.command_file.read_text().strip() for run in runs[1:]]
-    result.update(_chain_results(runs, timing))
-    return result
+        names["continued_with"] = [run.command_file.read_text().strip() for run in runs[1:]]
+    return names
 
 
 #: timing entries that add up over the runs of a chain
@@ -307,13 +311,7 @@ def row_so_far(cell: Cell, sweep_folder: str | os.PathLike[str]) -> dict[str, An
     runs = [run for run in run_chain(folder) if run.command_file.exists()] if folder.exists() else []  # written last
     if not runs:
         return None
-    row = {
-        "cell": cell.cell_id, "kind": cell.kind, **cell.labels, "status": "partial",
-        "run": str(runs[-1].path.relative_to(folder.parent.parent)),
-        "command": "python -m sb3_dpc.run " + shlex.join(train_command(cell, folder)),
-    }  # fmt: skip
-    if len(runs) > 1:
-        row["continued_with"] = [run.command_file.read_text().strip() for run in runs[1:]]
+    row = {"cell": cell.cell_id, "kind": cell.kind, **cell.labels, "status": "partial", **_run_names(cell, folder, runs)}
     row.update(_chain_evaluations(runs))
     trained_to = row["timesteps"][-1] if "timesteps" in row else 0
     last_timing = _latest_timing(runs[-1])
