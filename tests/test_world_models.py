@@ -685,6 +685,33 @@ def test_shared_draws_equal_a_per_member_loop(name: str, proxy_samples: int | No
         model.member_predictions(obs, action, proxy_samples=0)
 
 
+def test_bridge_sample_adds_the_elites_residual_noise(tiny_data: Transitions, tmp_path: Path) -> None:
+    """With ``sample_residual_noise`` a sampled step is the plain one (same w and elite) plus sigma_k x N(0, 1)."""
+    plain, noisy = tiny_model("dpc"), tiny_model("dpc", sample_residual_noise=True)
+    plain.fit(tiny_data)
+    noisy.fit(tiny_data)
+    obs, action = query_points(50)
+    # the same fit either way (the option acts on sampling only); members differ in their residual variance
+    np.testing.assert_array_equal(plain.predict(obs, action)[0], noisy.predict(obs, action)[0])
+    scales = 10.0 ** th.arange(noisy.ensemble_size, dtype=th.float32)[:, None]
+    noisy.residual_var = scales * th.tensor([0.01, 0.04, 0.09, 0.16])
+    rng = np.random.default_rng(5)
+    noisy_obs, noisy_reward = noisy.sample(obs, action, rng)
+    plain_obs, plain_reward = plain.sample(obs, action, np.random.default_rng(5))
+    # the draws the step consumed, in order: w, the elite per row, then the noise
+    replay = np.random.default_rng(5)
+    noisy.proxy_w_sampler.sample(th.as_tensor(obs), 1, replay)
+    members = noisy.elites[th.as_tensor(replay.integers(noisy.n_elites, size=50))].numpy()
+    noise = replay.standard_normal((50, 4))
+    expected = np.concatenate([plain_obs, plain_reward[:, None]], axis=1) + noisy.residual_var[members].sqrt().numpy() * noise
+    np.testing.assert_allclose(np.concatenate([noisy_obs, noisy_reward[:, None]], axis=1), expected, rtol=1e-5, atol=1e-5)
+    assert rng.standard_normal() == replay.standard_normal()  # nothing else was drawn
+    noisy.save(tmp_path / "noisy.pt")
+    assert WorldModel.load(tmp_path / "noisy.pt", device="cpu").sample_residual_noise is True
+    with pytest.raises(ValueError, match="sample_residual_noise must be True or False"):
+        tiny_model("dpc", sample_residual_noise="yes")
+
+
 # interface
 @pytest.mark.parametrize("name", ["naive", "dpc", "adjusted"])
 def test_prediction_shapes_and_dtypes(name: str, tiny_data: Transitions) -> None:

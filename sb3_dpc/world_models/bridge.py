@@ -195,6 +195,12 @@ class BridgeWorldModel(WorldModel):
         ``results/model_error/bridge_variants/README.md`` (v11)
     :param correction_kernel_rows: rows per kernel block of the closed-form correction (its cost is linear in the
         training rows and in this)
+    :param sample_residual_noise: :meth:`sample` (MBPO's rollout step) adds to the random elite's bridge at one draw of
+        w its held-out residual noise, N(0, diag σ²_k), as the uncertainty-aware hosts' step does
+        (:func:`~sb3_dpc.rollouts.base.model_step`). False (default): the w draw is the step's only noise, so the draws
+        are narrower than the env's do() draws where W does not carry all of the next state's noise, while the naive
+        model's Gaussian draws are wider (HalfCheetah: 0.76-0.87x against 2.5-2.9x the truth's variance in the
+        state, ``results/policy/halfcheetah_60k_do/README.md``)
     :param holdout_ratio: held-out fraction
     :param max_holdout: cap on held-out rows
     :param patience: epochs without improvement before stopping
@@ -237,6 +243,7 @@ class BridgeWorldModel(WorldModel):
         moment_correction: str | None = None,
         correction_solver: str = "gradient",
         correction_kernel_rows: int = 2048,
+        sample_residual_noise: bool = False,
         holdout_ratio: float = 0.2,
         max_holdout: int = 5000,
         patience: int = 5,
@@ -328,6 +335,8 @@ class BridgeWorldModel(WorldModel):
         check_number("correction_kernel_rows", correction_kernel_rows, 2, integer=True)
         self.correction_solver = correction_solver
         self.correction_kernel_rows = correction_kernel_rows
+        check_flag("sample_residual_noise", sample_residual_noise)
+        self.sample_residual_noise = bool(sample_residual_noise)
         self._stage: str | None = None  # "regression" / "correction" while a corrected bridge fits
         self._warm_phase: bool | None = None  # the phase of the last gradient step (None: none yet)
         self.gradient_steps_done = 0
@@ -701,6 +710,9 @@ class BridgeWorldModel(WorldModel):
         for member in members.unique():
             rows = members == member
             out[rows] = self._bridge(obs[rows], action[rows], proxy_w[rows], member[None])[0]
+        if self.sample_residual_noise:
+            noise = th.as_tensor(rng.standard_normal(out.shape), dtype=out.dtype, device=self.device)
+            out += self.residual_var[members].sqrt() * noise
         return out
 
     @th.no_grad()
