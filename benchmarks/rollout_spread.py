@@ -6,8 +6,9 @@ The states are the real next observations of the last ``--recent`` rows of one r
 run's rollouts start at its latest fits), the actions its policy's stochastic ones (as a rollout takes them). At each
 state the env's oracle draws ``--draws`` next observations and rewards under do(a) (kappa = 0, fresh U); each model
 draws as many with ``world_model.sample`` (the MBPO host's step: a random elite's Gaussian for the naive model, the
-bridge at one w ~ p(w | s) for the bridge); for a bridge, the uncertainty-aware hosts' step (the bridge at one shared
-draw plus its held-out residual noise) is scored as well, as ``<name>+residual``. Per model: the squared error of the
+bridge at one w ~ p(w | s) for the bridge, whatever its ``sample_residual_noise``); for a bridge, the uncertainty-aware
+hosts' step (the bridge at one shared draw plus its held-out residual noise, which is MBPO's step with
+``sample_residual_noise``) is scored as well, as ``<name>+residual``. Per model: the squared error of the
 draws' mean (state in units of the buffer's per-dimension std, summed over dimensions then averaged over states;
 reward raw), the draws' variance (the same units) beside the oracle's, and the energy score of the state draws
 (lower is better; the oracle against its own independent draws is the floor).
@@ -134,6 +135,8 @@ def main() -> None:
     flat_action = np.repeat(action[None], args.draws, 0).reshape(-1, action.shape[1])
     for name, path in models.items():
         world_model = SACDPC.load(path, device="cpu").world_model
+        if isinstance(world_model, BridgeWorldModel):
+            world_model.sample_residual_noise = False  # the w draw alone; "+residual" below scores the noisy step
         model_rng = np.random.default_rng(args.seed + 1)
         draw_obs, draw_reward = world_model.sample(flat_obs, flat_action, model_rng)
         shape = (args.draws, args.n_states)
