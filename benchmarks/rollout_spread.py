@@ -10,8 +10,11 @@ bridge at one w ~ p(w | s) for the bridge, whatever its ``sample_residual_noise`
 hosts' step (the bridge at one shared draw plus its held-out residual noise, which is MBPO's step with
 ``sample_residual_noise``) is scored as well, as ``<name>+residual``. Per model: the squared error of the
 draws' mean (state in units of the buffer's per-dimension std, summed over dimensions then averaged over states;
-reward raw), the draws' variance (the same units) beside the oracle's, and the energy score of the state draws
-(lower is better; the oracle against its own independent draws is the floor).
+reward raw), the draws' variance (the same units) beside the oracle's, the energy score of the state draws
+(lower is better; the oracle against its own independent draws is the floor), and where the task terminates (Hopper)
+the share of draws the task's termination function ends (a rollout row's done flag) and the mean over states of the
+absolute difference between the model's and the oracle's termination probabilities (the floor: the oracle's two
+halves of draws against each other).
 
     python benchmarks/rollout_spread.py --env ConfoundedHalfCheetah-v0 --env-kwargs reward_confounding:0.3 \
         --states RUN/rl_model_50000_steps.zip RUN/rl_model_replay_buffer_50000_steps.pkl \
@@ -31,10 +34,12 @@ import torch as th
 import sb3_dpc  # noqa: F401 (registers the envs)
 from sb3_dpc.algos import SACDPC
 from sb3_dpc.buffers import ProxyReplayBuffer
+from sb3_dpc.envs.termination import never
 from sb3_dpc.utils import atomic_write_json, parse_key_values
 from sb3_dpc.world_models.bridge import BridgeWorldModel
 
 METRICS = ("state_mean_se", "state_var", "reward_mean_se", "reward_var", "energy_score")
+TERMINATION_METRICS = ("terminated", "terminated_prob_ae")
 
 
 def energy_score(draws: np.ndarray, truth: np.ndarray) -> float:
@@ -56,6 +61,14 @@ def scores(
         "reward_mean_se": float(((reward.mean(0) - true_reward.mean(0)) ** 2).mean()),
         "reward_var": float(reward.var(0).mean()),
         "energy_score": energy_score(obs, true_obs),
+    }
+
+
+def termination_scores(done: np.ndarray, true_done: np.ndarray) -> dict[str, float]:
+    """The TERMINATION_METRICS of (M, n) done flags of model draws against the oracle's of the same shape."""
+    return {
+        "terminated": float(done.mean()),
+        "terminated_prob_ae": float(np.abs(done.mean(0) - true_done.mean(0)).mean()),
     }
 
 
@@ -130,6 +143,22 @@ def main() -> None:
     ]
     true_obs, true_reward = np.stack([o[:, 0] for o, _ in truth], 1), np.stack([r[:, 0] for _, r in truth], 1)
     results = {"oracle": oracle_scores(true_obs, true_reward, scale)}
+    terminates = env.termination_fn is not never
+
+    def done_of(draw_obs: np.ndarray) -> np.ndarray:
+        """(M, n) the task's termination of (M, n, ds) draws from the states with the actions."""
+        states, actions = np.broadcast_to(obs, draw_obs.shape), np.broadcast_to(action, (*draw_obs.shape[:2], action.shape[1]))
+        return np.asarray(env.termination_fn(states, actions, draw_obs), dtype=bool)
+
+    def score(draw_obs: np.ndarray, draw_reward: np.ndarray) -> dict[str, float]:
+        """Every metric of (M, n, ds) / (M, n) model draws against the oracle's."""
+        found = scores(draw_obs, draw_reward, true_obs, true_reward, scale)
+        return found | (termination_scores(done_of(draw_obs), true_done) if terminates else {})
+
+    if terminates:
+        true_done, half = done_of(true_obs), args.draws // 2
+        floor = termination_scores(true_done[:half], true_done[half:])["terminated_prob_ae"]
+        results["oracle"] |= {"terminated": float(true_done.mean()), "terminated_prob_ae": floor}
 
     flat_obs = np.repeat(obs[None], args.draws, 0).reshape(-1, obs.shape[1])
     flat_action = np.repeat(action[None], args.draws, 0).reshape(-1, action.shape[1])
@@ -140,12 +169,13 @@ def main() -> None:
         model_rng = np.random.default_rng(args.seed + 1)
         draw_obs, draw_reward = world_model.sample(flat_obs, flat_action, model_rng)
         shape = (args.draws, args.n_states)
-        results[name] = scores(draw_obs.reshape(*shape, -1), draw_reward.reshape(shape), true_obs, true_reward, scale)
+        results[name] = score(draw_obs.reshape(*shape, -1), draw_reward.reshape(shape))
         if isinstance(world_model, BridgeWorldModel):
             draws = residual_draws(world_model, flat_obs, flat_action, model_rng).reshape(*shape, -1)
-            results[f"{name}+residual"] = scores(draws[..., :-1], draws[..., -1], true_obs, true_reward, scale)
+            results[f"{name}+residual"] = score(draws[..., :-1], draws[..., -1])
     for name, values in results.items():
-        print(f"{name:>24}", " ".join(f"{key} {values[key]:.4f}" for key in METRICS))
+        keys = METRICS + (TERMINATION_METRICS if terminates else ())
+        print(f"{name:>24}", " ".join(f"{key} {values[key]:.4f}" for key in keys))
     payload = {"args": vars(args), "results": results}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.out, payload)

@@ -129,6 +129,11 @@ def test_rollout_spread_scores_a_shifted_and_a_collapsed_model_against_the_truth
     assert floor["reward_mean_se"] == pytest.approx(2 * 1.0 / 400, rel=0.3)
     assert floor["state_mean_se"] == pytest.approx(fresh["state_mean_se"], rel=0.3)  # a perfect model is at the floor
     assert floor["energy_score"] == pytest.approx(fresh["energy_score"], abs=0.02)
+    true_done = np.zeros((4, 3), dtype=bool)
+    true_done[:2, 0] = True  # state 0 ends half the time, the others never
+    never_done = script.termination_scores(np.zeros_like(true_done), true_done)
+    assert never_done == {"terminated": 0.0, "terminated_prob_ae": pytest.approx(0.5 / 3)}
+    assert script.termination_scores(true_done[::-1], true_done) == {"terminated": 2 / 12, "terminated_prob_ae": 0.0}
 
 
 def test_fit_cost_alternates_the_first_model_and_pairs_each_repeats_fits() -> None:
