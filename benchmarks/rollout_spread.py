@@ -3,7 +3,8 @@ The one-step predictive distribution that model rollouts sample, against the env
 saved in agent checkpoints, at the same states and actions.
 
 The states are the real next observations of the last ``--recent`` rows of one run's saved replay buffer (where that
-run's rollouts start at its latest fits), the actions its policy's stochastic ones (as a rollout takes them). At each
+run's rollouts start at its latest fits), the actions its policy's stochastic ones (as a rollout takes them;
+``--deterministic-actions``: its mean actions, where the training loop's held-out k-step error is measured). At each
 state the env's oracle draws ``--draws`` next observations and rewards under do(a) (kappa = 0, fresh U); each model
 draws as many with ``world_model.sample`` (the MBPO host's step: a random elite's Gaussian for the naive model, the
 bridge at one w ~ p(w | s) for the bridge, whatever its ``sample_residual_noise``); for a bridge, the uncertainty-aware
@@ -92,6 +93,44 @@ def residual_draws(world_model: BridgeWorldModel, obs: np.ndarray, action: np.nd
     return mean[members, rows] + np.sqrt(var[members, rows]) * rng.standard_normal(mean.shape[1:])
 
 
+def parse_models(entries: list[str]) -> dict[str, str]:
+    """``NAME=AGENT_ZIP`` entries as {name: path}; names distinct, not 'oracle' and not ending in '+residual'."""
+    models: dict[str, str] = {}
+    for entry in entries:
+        name, sep, path = entry.partition("=")
+        if not sep or not name or not path:
+            raise ValueError(f"--model takes NAME=AGENT_ZIP, got {entry!r}")
+        if name in models or name == "oracle" or name.endswith("+residual"):
+            raise ValueError(f"--model names must be distinct, not 'oracle' and not end in '+residual', got {name!r}")
+        models[name] = path
+    for path in models.values():
+        if list(Path(path).parent.glob("**/*vecnormalize*.pkl")):
+            raise ValueError(f"{path}: the run normalized its observations (VecNormalize), which this script does not undo")
+    return models
+
+
+def load_states(buffer_path: str, recent: int, n_states: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+    """
+    ``n_states`` real next observations drawn from the newest ``recent`` rows of a saved one-env replay buffer of a
+    model-based run, their simulator states, and the buffer's per-dimension std of the next observation (1 where a
+    dimension is constant): (n, ds), (n, d_sim), (ds,).
+    """
+    with open(buffer_path, "rb") as file:
+        buffer = pickle.load(file)
+    if not isinstance(buffer, ProxyReplayBuffer) or buffer.n_envs != 1:
+        raise ValueError(f"{buffer_path} must hold a one-env ProxyReplayBuffer (a model-based run's)")
+    if "sim_state" not in buffer.extras:
+        raise ValueError(f"{buffer_path} has no simulator states (the run's buffer had store_sim_state=False)")
+    stored = buffer.buffer_size if buffer.full else buffer.pos
+    if stored < recent:
+        raise ValueError(f"{buffer_path} holds {stored} rows, fewer than --recent {recent}")
+    newest = (buffer.pos - 1 - np.arange(recent)) % buffer.buffer_size  # a full buffer's newest rows end at pos
+    rows = np.sort(rng.choice(newest, n_states, replace=False))
+    std = buffer.next_observations[:stored, 0].std(axis=0)
+    scale = np.where(std > 1e-8, std, 1.0)  # a constant dimension in raw units
+    return buffer.next_observations[rows, 0], buffer.extras["sim_state"][rows, 0], scale
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", required=True, help="the training env id, e.g. ConfoundedHalfCheetah-v0")
@@ -102,39 +141,20 @@ def main() -> None:
     parser.add_argument("--recent", type=int, default=5000)
     parser.add_argument("--draws", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--deterministic-actions", action="store_true", help="the policy's mean actions")
     parser.add_argument("--out", required=True, help="JSON file")
     args = parser.parse_args()
-    models: dict[str, str] = {}
-    for entry in args.model:
-        name, sep, path = entry.partition("=")
-        if not sep or not name or not path:
-            parser.error(f"--model takes NAME=AGENT_ZIP, got {entry!r}")
-        if name in models or name == "oracle" or name.endswith("+residual"):
-            parser.error(f"--model names must be distinct, not 'oracle' and not end in '+residual', got {name!r}")
-        models[name] = path
-    for path in [args.states[0], *models.values()]:
-        if list(Path(path).parent.glob("**/*vecnormalize*.pkl")):
-            parser.error(f"{path}: the run normalized its observations (VecNormalize), which this script does not undo")
     if args.draws < 2 or args.draws % 2 or args.n_states < 1 or args.recent < args.n_states:
         parser.error("--draws must be even and >= 2, --n-states >= 1 and --recent >= --n-states")
     th.set_num_threads(1)
-
-    with open(args.states[1], "rb") as file:
-        buffer = pickle.load(file)
-    if not isinstance(buffer, ProxyReplayBuffer) or buffer.n_envs != 1:
-        parser.error(f"{args.states[1]} must hold a one-env ProxyReplayBuffer (a model-based run's)")
-    if "sim_state" not in buffer.extras:
-        parser.error(f"{args.states[1]} has no simulator states (the run's buffer had store_sim_state=False)")
-    stored = buffer.buffer_size if buffer.full else buffer.pos
-    if stored < args.recent:
-        parser.error(f"{args.states[1]} holds {stored} rows, fewer than --recent {args.recent}")
     rng = np.random.default_rng(args.seed)
-    newest = (buffer.pos - 1 - np.arange(args.recent)) % buffer.buffer_size  # a full buffer's newest rows end at pos
-    rows = np.sort(rng.choice(newest, args.n_states, replace=False))
-    obs, sim_states = buffer.next_observations[rows, 0], buffer.extras["sim_state"][rows, 0]
-    std = buffer.next_observations[:stored, 0].std(axis=0)
-    scale = np.where(std > 1e-8, std, 1.0)  # a constant dimension in raw units
-    action, _ = SACDPC.load(args.states[0], device="cpu").predict(obs, deterministic=False)
+    try:
+        models = parse_models(args.model)
+        parse_models([f"states={args.states[0]}"])  # the states' run must not be normalized either
+        obs, sim_states, scale = load_states(args.states[1], args.recent, args.n_states, rng)
+    except ValueError as error:
+        parser.error(str(error))
+    action, _ = SACDPC.load(args.states[0], device="cpu").predict(obs, deterministic=args.deterministic_actions)
 
     env: Any = gym.make(args.env, **parse_key_values(args.env_kwargs, "--env-kwargs")).unwrapped
     truth = [

@@ -136,6 +136,31 @@ def test_rollout_spread_scores_a_shifted_and_a_collapsed_model_against_the_truth
     assert script.termination_scores(true_done[::-1], true_done) == {"terminated": 2 / 12, "terminated_prob_ae": 0.0}
 
 
+def test_action_response_separates_a_damped_a_spurious_and_a_level_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))  # it imports its sibling rollout_spread
+    script = _load_script("action_response")
+    rng = np.random.default_rng(0)
+    truth = rng.normal(size=(50, 1, 2)) + rng.normal(size=(50, 6, 2))  # a level per state, a response per action
+    exact = script.response_scores(truth, truth)
+    assert exact == {"mse": 0.0, "action_mse": 0.0, "action_slope": pytest.approx(1.0), "action_corr": pytest.approx(1.0)}
+    level = script.response_scores(truth + rng.normal(size=(50, 1, 2)), truth)  # wrong levels, the right response
+    assert level["mse"] > 1.0 and level["action_mse"] == pytest.approx(0.0, abs=1e-12)
+    assert level["action_slope"] == pytest.approx(1.0)
+    state_mean = truth.mean(axis=1, keepdims=True)
+    damped = script.response_scores(state_mean + 0.5 * (truth - state_mean), truth)
+    assert damped["action_slope"] == pytest.approx(0.5) and damped["action_corr"] == pytest.approx(1.0)
+    flat = script.response_scores(np.broadcast_to(state_mean, truth.shape), truth)
+    assert flat["action_slope"] == pytest.approx(0.0, abs=1e-12) and flat["action_corr"] == 0.0
+    spurious = script.response_scores(truth + rng.normal(size=truth.shape), truth)  # a response the truth does not have
+    assert spurious["action_mse"] > 1.0 and spurious["action_slope"] == pytest.approx(1.0, abs=0.15)
+    assert spurious["action_corr"] < 0.9
+    mean_action = np.array([[0.0, 0.9], [-0.5, 0.2]], dtype=np.float32)
+    actions = script.perturbed_actions(mean_action, 5, 0.5, -np.ones(2), np.ones(2), rng)
+    assert actions.shape == (2, 5, 2) and actions.dtype == np.float32
+    np.testing.assert_array_equal(actions[:, 0], mean_action)  # the mean action first, then perturbations
+    assert np.abs(actions).max() <= 1.0 and (actions[:, 1:] != mean_action[:, None]).all()
+
+
 def test_fit_cost_alternates_the_first_model_and_pairs_each_repeats_fits() -> None:
     fit_cost = _load_script("fit_cost")
     calls = []

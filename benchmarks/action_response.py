@@ -1,0 +1,145 @@
+"""
+How each world model's one-step prediction responds to the action, against the env's do() truth, for world models
+saved in agent checkpoints: the signal SAC learns from in model rollouts is how the predicted reward and next state
+change with the action at a state, not their level there.
+
+States as ``benchmarks/rollout_spread.py`` takes them (real next observations from the newest ``--recent`` rows of one
+run's saved replay buffer, with their simulator states). At each state ``--actions`` actions: that run's policy's mean
+action and ``--actions`` - 1 perturbations of it (Gaussian, std ``--action-noise`` in the action space's units, clipped
+to its bounds). Truth: the mean of ``--mc-samples`` oracle draws under do(a) (kappa = 0, fresh U); a model's prediction:
+``world_model.predict`` (the naive ensemble's mean, the bridge integrated over w ~ p(w | s)). Per model, for the reward
+and for the next state (in units of the buffer's per-dimension std, summed over dimensions): the MSE over all (state,
+action) pairs, and the action-driven part, after removing each state's mean over its actions from the truth and from
+the prediction: its MSE, the slope of the prediction's on the truth's (1: the response's size is right; below 1 it is
+damped) and their correlation. The oracle row reports the truth's action-driven variance and the variance of its
+Monte-Carlo means (which the truth's action-driven variance includes, damping every model's slope a little).
+``--fit-naive`` adds the naive model of Table 1's protocol (``sb3_dpc.model_error.CPU_MODEL_KWARGS``: the cpu preset's
+5 x 3 x 200 ensemble, up to 1 500 gradient steps) fitted here on every real row of the states' buffer, as
+``naive (buffer)``: the confounded regression on that run's own data.
+
+    python benchmarks/action_response.py --env ConfoundedHopper-v0 --env-kwargs reward_confounding:0.3 \\
+        --states RUN/rl_model_20000_steps.zip RUN/rl_model_replay_buffer_20000_steps.pkl \\
+        --model sac-mbpo-do=DO_RUN/rl_model_20000_steps.zip --model sac-dpc=RUN/rl_model_20000_steps.zip \\
+        --out results/policy/hopper_60k_residual_noise/action_response/seed1_20k_states_rn.json
+"""
+
+import argparse
+import pickle
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from rollout_spread import load_states, parse_models  # the sibling script's states (run from the repository root)
+
+import sb3_dpc  # noqa: F401 (registers the envs)
+from sb3_dpc.algos import SACDPC
+from sb3_dpc.model_error import CPU_MODEL_KWARGS
+from sb3_dpc.utils import atomic_write_json, parse_key_values
+from sb3_dpc.world_models import NaiveWorldModel
+
+CHANNELS = ("reward", "state")
+
+
+def response_scores(prediction: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """
+    (n_states, n_actions, d) predictions against truths: the MSE (summed over d), and of their action-driven parts
+    (each state's mean over its actions removed) the MSE, the pooled slope of prediction on truth and the correlation.
+    """
+    centred_prediction = prediction - prediction.mean(axis=1, keepdims=True)
+    centred_truth = truth - truth.mean(axis=1, keepdims=True)
+    cross, truth_square = (centred_prediction * centred_truth).sum(), (centred_truth**2).sum()
+    prediction_square = (centred_prediction**2).sum()
+    flat = prediction_square <= 1e-12 * truth_square  # no response to the action, up to rounding
+    return {
+        "mse": float(((prediction - truth) ** 2).sum(-1).mean()),
+        "action_mse": float(((centred_prediction - centred_truth) ** 2).sum(-1).mean()),
+        "action_slope": float(cross / truth_square),
+        "action_corr": 0.0 if flat else float(cross / np.sqrt(truth_square * prediction_square)),
+    }
+
+
+def perturbed_actions(
+    mean_action: np.ndarray, n_actions: int, noise: float, low: np.ndarray, high: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
+    """(n, n_actions, da): each row's mean action first, then ``n_actions - 1`` Gaussian perturbations, clipped."""
+    jitter = noise * rng.standard_normal((mean_action.shape[0], n_actions - 1, mean_action.shape[1]))
+    perturbed = np.clip(mean_action[:, None] + jitter, low, high)
+    return np.concatenate([mean_action[:, None], perturbed], axis=1).astype(np.float32)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", required=True, help="the training env id, e.g. ConfoundedHopper-v0")
+    parser.add_argument("--env-kwargs", nargs="*", default=[], help="key:value pairs, as the training run's")
+    parser.add_argument("--states", nargs=2, required=True, metavar=("AGENT_ZIP", "BUFFER_PKL"))
+    parser.add_argument("--model", action="append", required=True, metavar="NAME=AGENT_ZIP")
+    parser.add_argument("--n-states", type=int, default=100)
+    parser.add_argument("--recent", type=int, default=5000)
+    parser.add_argument("--actions", type=int, default=8, help="actions per state (the mean action and perturbations)")
+    parser.add_argument("--action-noise", type=float, default=0.3)
+    parser.add_argument("--mc-samples", type=int, default=64)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--fit-naive", action="store_true", help="also score a naive model fitted on the states' buffer")
+    parser.add_argument("--out", required=True, help="JSON file")
+    args = parser.parse_args()
+    if args.n_states < 1 or args.recent < args.n_states or args.actions < 2 or args.mc_samples < 2:
+        parser.error("--n-states must be >= 1, --recent >= --n-states, --actions >= 2 and --mc-samples >= 2")
+    if not args.action_noise > 0:
+        parser.error(f"--action-noise must be > 0, got {args.action_noise}")
+    th.set_num_threads(1)
+    rng = np.random.default_rng(args.seed)
+    try:
+        models = parse_models(args.model)
+        parse_models([f"states={args.states[0]}"])  # the states' run must not be normalized either
+        obs, sim_states, scale = load_states(args.states[1], args.recent, args.n_states, rng)
+    except ValueError as error:
+        parser.error(str(error))
+
+    env: Any = gym.make(args.env, **parse_key_values(args.env_kwargs, "--env-kwargs")).unwrapped
+    mean_action, _ = SACDPC.load(args.states[0], device="cpu").predict(obs, deterministic=True)
+    actions = perturbed_actions(mean_action, args.actions, args.action_noise, env.action_space.low, env.action_space.high, rng)
+    n, k = actions.shape[:2]
+    true_obs, true_reward = np.empty((n, k, obs.shape[1])), np.empty((n, k, 1))
+    mc_var = {"reward": 0.0, "state": 0.0}
+    for i in range(n):
+        for j in range(k):
+            seed = int(rng.integers(2**31))
+            draws_obs, draws_reward = env.interventional_samples(sim_states[i], actions[i, j][None], args.mc_samples, seed)
+            true_obs[i, j], true_reward[i, j] = draws_obs[:, 0].mean(0) / scale, draws_reward[:, 0].mean()
+            mc_var["state"] += (draws_obs[:, 0] / scale).var(0, ddof=1).sum() / args.mc_samples / (n * k)
+            mc_var["reward"] += draws_reward[:, 0].var(ddof=1) / args.mc_samples / (n * k)
+    truths = {"reward": true_reward, "state": true_obs}
+    results: dict[str, dict[str, float]] = {
+        "oracle": {
+            f"{channel}_{key}": float(value)
+            for channel, truth in truths.items()
+            for key, value in (
+                ("action_var", ((truth - truth.mean(axis=1, keepdims=True)) ** 2).sum(-1).mean()),
+                ("mc_var", mc_var[channel]),
+            )
+        }
+    }
+    world_models = {name: SACDPC.load(path, device="cpu").world_model for name, path in models.items()}
+    if args.fit_naive:
+        with open(args.states[1], "rb") as file:
+            data = pickle.load(file).real_transitions()
+        naive = NaiveWorldModel(obs.shape[1], actions.shape[2], **CPU_MODEL_KWARGS, seed=args.seed)
+        naive.fit(data)
+        world_models["naive (buffer)"] = naive
+    flat_obs, flat_action = np.repeat(obs, k, axis=0), actions.reshape(n * k, -1)
+    for name, world_model in world_models.items():
+        predicted_obs, predicted_reward = world_model.predict(flat_obs, flat_action)
+        predictions = {"reward": predicted_reward.reshape(n, k, 1), "state": predicted_obs.reshape(n, k, -1) / scale}
+        results[name] = {
+            f"{channel}_{key}": value
+            for channel in CHANNELS
+            for key, value in response_scores(predictions[channel], truths[channel]).items()
+        }
+    for name, values in results.items():
+        print(f"{name:>16}", " ".join(f"{key} {value:.4f}" for key, value in values.items()))
+    atomic_write_json(args.out, {"args": vars(args), "results": results})
+
+
+if __name__ == "__main__":
+    main()
