@@ -17,7 +17,7 @@ adjusted model likewise evaluates its Gaussian heads at one shared draw. Both ho
 the Gaussian of one uniformly random elite (the one M2AC's uncertainty singles out): for the naive model exactly
 :meth:`~sb3_dpc.world_models.base.WorldModel.sample`; for the bridge h_k(s, a, w) plus its residual noise, so over
 the w draw the row follows the interventional distribution when W pins down U (MBPO's host plugs one w draw into
-the bridge too, without the residual noise).
+the bridge too, without the residual noise unless the bridge's ``sample_residual_noise``).
 """
 
 from abc import ABC, abstractmethod

@@ -199,8 +199,9 @@ class BridgeWorldModel(WorldModel):
         w its held-out residual noise, N(0, diag σ²_k), as the uncertainty-aware hosts' step does
         (:func:`~sb3_dpc.rollouts.base.model_step`). False (default): the w draw is the step's only noise, so the draws
         are narrower than the env's do() draws where W does not carry all of the next state's noise, while the naive
-        model's Gaussian draws are wider (HalfCheetah: 0.76-0.87x against 2.5-2.9x the truth's variance in the
-        state, ``results/policy/halfcheetah_60k_do/README.md``)
+        model's Gaussian draws are wider (the state's variance against the truth's: HalfCheetah 0.76-0.87x, with the
+        noise 2.1-2.4x, the do() model 2.5-2.9x, ``results/policy/halfcheetah_60k_do/README.md``; Hopper 0.48x, with
+        the noise 0.80x, the do() model 1.26x, ``results/policy/hopper_60k_residual_noise/README.md``)
     :param holdout_ratio: held-out fraction
     :param max_holdout: cap on held-out rows
     :param patience: epochs without improvement before stopping
