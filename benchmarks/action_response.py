@@ -25,6 +25,7 @@ Monte-Carlo means (which the truth's action-driven variance includes, damping ev
 
 import argparse
 import pickle
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -39,6 +40,7 @@ from sb3_dpc.utils import atomic_write_json, parse_key_values
 from sb3_dpc.world_models import NaiveWorldModel
 
 CHANNELS = ("reward", "state")
+NAIVE = "naive (buffer)"  # the name of --fit-naive's model
 
 
 def response_scores(prediction: np.ndarray, truth: np.ndarray) -> dict[str, float]:
@@ -91,6 +93,8 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     try:
         models = parse_models(args.model)
+        if args.fit_naive and NAIVE in models:
+            raise ValueError(f"--fit-naive scores its model as {NAIVE!r}: give the --model of that name another name")
         parse_models([f"states={args.states[0]}"])  # the states' run must not be normalized either
         obs, sim_states, scale = load_states(args.states[1], args.recent, args.n_states, rng)
     except ValueError as error:
@@ -126,7 +130,7 @@ def main() -> None:
             data = pickle.load(file).real_transitions()
         naive = NaiveWorldModel(obs.shape[1], actions.shape[2], **CPU_MODEL_KWARGS, seed=args.seed)
         naive.fit(data)
-        world_models["naive (buffer)"] = naive
+        world_models[NAIVE] = naive
     flat_obs, flat_action = np.repeat(obs, k, axis=0), actions.reshape(n * k, -1)
     for name, world_model in world_models.items():
         predicted_obs, predicted_reward = world_model.predict(flat_obs, flat_action)
@@ -138,6 +142,7 @@ def main() -> None:
         }
     for name, values in results.items():
         print(f"{name:>16}", " ".join(f"{key} {value:.4f}" for key, value in values.items()))
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.out, {"args": vars(args), "results": results})
 
 
