@@ -31,7 +31,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
-from rollout_spread import load_states, parse_models  # the sibling script's states (run from the repository root)
+
+# the sibling script's states (run from the repository root)
+from rollout_spread import add_state_arguments, load_states, parse_models
 
 import sb3_dpc  # noqa: F401 (registers the envs)
 from sb3_dpc.algos import SACDPC
@@ -72,12 +74,7 @@ def perturbed_actions(
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env", required=True, help="the training env id, e.g. ConfoundedHopper-v0")
-    parser.add_argument("--env-kwargs", nargs="*", default=[], help="key:value pairs, as the training run's")
-    parser.add_argument("--states", nargs=2, required=True, metavar=("AGENT_ZIP", "BUFFER_PKL"))
-    parser.add_argument("--model", action="append", required=True, metavar="NAME=AGENT_ZIP")
-    parser.add_argument("--n-states", type=int, default=100)
-    parser.add_argument("--recent", type=int, default=5000)
+    add_state_arguments(parser, n_states=100)
     parser.add_argument("--actions", type=int, default=8, help="actions per state (the mean action and perturbations)")
     parser.add_argument("--action-noise", type=float, default=0.3)
     parser.add_argument("--mc-samples", type=int, default=64)

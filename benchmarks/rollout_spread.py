@@ -131,14 +131,19 @@ def load_states(buffer_path: str, recent: int, n_states: int, rng: np.random.Gen
     return buffer.next_observations[rows, 0], buffer.extras["sim_state"][rows, 0], scale
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env", required=True, help="the training env id, e.g. ConfoundedHalfCheetah-v0")
+def add_state_arguments(parser: argparse.ArgumentParser, n_states: int) -> None:
+    """The arguments every checkpoint-states benchmark takes: the env, the states' run, the models, the states."""
+    parser.add_argument("--env", required=True, help="the training env id, e.g. ConfoundedHopper-v0")
     parser.add_argument("--env-kwargs", nargs="*", default=[], help="key:value pairs, as the training run's")
     parser.add_argument("--states", nargs=2, required=True, metavar=("AGENT_ZIP", "BUFFER_PKL"))
     parser.add_argument("--model", action="append", required=True, metavar="NAME=AGENT_ZIP")
-    parser.add_argument("--n-states", type=int, default=200)
+    parser.add_argument("--n-states", type=int, default=n_states)
     parser.add_argument("--recent", type=int, default=5000)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_state_arguments(parser, n_states=200)
     parser.add_argument("--draws", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--deterministic-actions", action="store_true", help="the policy's mean actions")
