@@ -26,7 +26,7 @@ Monte-Carlo means (which the truth's action-driven variance includes, damping ev
 import argparse
 import pickle
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -39,7 +39,7 @@ import sb3_dpc  # noqa: F401 (registers the envs)
 from sb3_dpc.algos import SACDPC
 from sb3_dpc.model_error import CPU_MODEL_KWARGS
 from sb3_dpc.utils import atomic_write_json, parse_key_values
-from sb3_dpc.world_models import NaiveWorldModel
+from sb3_dpc.world_models import NaiveWorldModel, WorldModel
 
 CHANNELS = ("reward", "state")
 NAIVE = "naive (buffer)"  # the name of --fit-naive's model
@@ -72,32 +72,36 @@ def perturbed_actions(
     return np.concatenate([mean_action[:, None], perturbed], axis=1).astype(np.float32)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_state_arguments(parser, n_states=100)
+def add_response_arguments(parser: argparse.ArgumentParser, models: bool = True) -> None:
+    """The arguments of the states, actions and truth (shared with ``benchmarks/overlap_control.py``)."""
+    add_state_arguments(parser, n_states=100, models=models)
     parser.add_argument("--actions", type=int, default=8, help="actions per state (the mean action and perturbations)")
     parser.add_argument("--action-noise", type=float, default=0.3)
     parser.add_argument("--mc-samples", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--fit-naive", action="store_true", help="also score a naive model fitted on the states' buffer")
     parser.add_argument("--out", required=True, help="JSON file")
-    args = parser.parse_args()
+
+
+def check_response_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     if args.n_states < 1 or args.recent < args.n_states or args.actions < 2 or args.mc_samples < 2:
         parser.error("--n-states must be >= 1, --recent >= --n-states, --actions >= 2 and --mc-samples >= 2")
     if not args.action_noise > 0:
         parser.error(f"--action-noise must be > 0, got {args.action_noise}")
-    th.set_num_threads(1)
-    rng = np.random.default_rng(args.seed)
-    try:
-        models = parse_models(args.model)
-        if args.fit_naive and NAIVE in models:
-            raise ValueError(f"--fit-naive scores its model as {NAIVE!r}: give the --model of that name another name")
-        parse_models([f"states={args.states[0]}"])  # the states' run must not be normalized either
-        obs, sim_states, scale = load_states(args.states[1], args.recent, args.n_states, rng)
-    except ValueError as error:
-        parser.error(str(error))
 
-    env: Any = gym.make(args.env, **parse_key_values(args.env_kwargs, "--env-kwargs")).unwrapped
+
+class ResponseProblem(NamedTuple):
+    """The states, their perturbed actions and the do() truth every model is scored against."""
+
+    obs: np.ndarray  # (n, ds)
+    actions: np.ndarray  # (n, k, da)
+    scale: np.ndarray  # (ds,) the buffer's per-dimension std of the next observation
+    truths: dict[str, np.ndarray]  # channel -> (n, k, d), the state in units of scale
+    oracle: dict[str, float]  # the truth's action-driven and Monte-Carlo variances
+
+
+def response_problem(env: Any, args: argparse.Namespace, rng: np.random.Generator) -> ResponseProblem:
+    """The states of ``--states``, its policy's mean action and perturbations there, and the do() truth of each pair."""
+    obs, sim_states, scale = load_states(args.states[1], args.recent, args.n_states, rng)
     mean_action, _ = SACDPC.load(args.states[0], device="cpu").predict(obs, deterministic=True)
     actions = perturbed_actions(mean_action, args.actions, args.action_noise, env.action_space.low, env.action_space.high, rng)
     n, k = actions.shape[:2]
@@ -111,36 +115,65 @@ def main() -> None:
             mc_var["state"] += (draws_obs[:, 0] / scale).var(0, ddof=1).sum() / args.mc_samples / (n * k)
             mc_var["reward"] += draws_reward[:, 0].var(ddof=1) / args.mc_samples / (n * k)
     truths = {"reward": true_reward, "state": true_obs}
-    results: dict[str, dict[str, float]] = {
-        "oracle": {
-            f"{channel}_{key}": float(value)
-            for channel, truth in truths.items()
-            for key, value in (
-                ("action_var", ((truth - truth.mean(axis=1, keepdims=True)) ** 2).sum(-1).mean()),
-                ("mc_var", mc_var[channel]),
-            )
-        }
+    oracle = {
+        f"{channel}_{key}": float(value)
+        for channel, truth in truths.items()
+        for key, value in (
+            ("action_var", ((truth - truth.mean(axis=1, keepdims=True)) ** 2).sum(-1).mean()),
+            ("mc_var", mc_var[channel]),
+        )
     }
-    world_models = {name: SACDPC.load(path, device="cpu").world_model for name, path in models.items()}
-    if args.fit_naive:
-        with open(args.states[1], "rb") as file:
-            data = pickle.load(file).real_transitions()
-        naive = NaiveWorldModel(obs.shape[1], actions.shape[2], **CPU_MODEL_KWARGS, seed=args.seed)
-        naive.fit(data)
-        world_models[NAIVE] = naive
-    flat_obs, flat_action = np.repeat(obs, k, axis=0), actions.reshape(n * k, -1)
-    for name, world_model in world_models.items():
-        predicted_obs, predicted_reward = world_model.predict(flat_obs, flat_action)
-        predictions = {"reward": predicted_reward.reshape(n, k, 1), "state": predicted_obs.reshape(n, k, -1) / scale}
-        results[name] = {
-            f"{channel}_{key}": value
-            for channel in CHANNELS
-            for key, value in response_scores(predictions[channel], truths[channel]).items()
-        }
+    return ResponseProblem(obs, actions, scale, truths, oracle)
+
+
+def score_model(world_model: WorldModel, problem: ResponseProblem) -> dict[str, float]:
+    """:func:`response_scores` of ``world_model.predict`` at every (state, action) pair, per channel."""
+    n, k = problem.actions.shape[:2]
+    flat_obs, flat_action = np.repeat(problem.obs, k, axis=0), problem.actions.reshape(n * k, -1)
+    predicted_obs, predicted_reward = world_model.predict(flat_obs, flat_action)
+    predictions = {"reward": predicted_reward.reshape(n, k, 1), "state": predicted_obs.reshape(n, k, -1) / problem.scale}
+    return {
+        f"{channel}_{key}": value
+        for channel in CHANNELS
+        for key, value in response_scores(predictions[channel], problem.truths[channel]).items()
+    }
+
+
+def report(results: dict[str, dict[str, float]], args: argparse.Namespace) -> None:
+    """Print the rows and write them with the arguments to ``--out``."""
     for name, values in results.items():
         print(f"{name:>16}", " ".join(f"{key} {value:.4f}" for key, value in values.items()))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.out, {"args": vars(args), "results": results})
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_response_arguments(parser)
+    parser.add_argument("--fit-naive", action="store_true", help="also score a naive model fitted on the states' buffer")
+    args = parser.parse_args()
+    check_response_arguments(parser, args)
+    th.set_num_threads(1)
+    rng = np.random.default_rng(args.seed)
+    try:
+        models = parse_models(args.model)
+        if args.fit_naive and NAIVE in models:
+            raise ValueError(f"--fit-naive scores its model as {NAIVE!r}: give the --model of that name another name")
+        parse_models([f"states={args.states[0]}"])  # the states' run must not be normalized either
+        env: Any = gym.make(args.env, **parse_key_values(args.env_kwargs, "--env-kwargs")).unwrapped
+        problem = response_problem(env, args, rng)
+    except ValueError as error:
+        parser.error(str(error))
+    world_models = {name: SACDPC.load(path, device="cpu").world_model for name, path in models.items()}
+    if args.fit_naive:
+        with open(args.states[1], "rb") as file:
+            data = pickle.load(file).real_transitions()
+        naive = NaiveWorldModel(problem.obs.shape[1], problem.actions.shape[2], **CPU_MODEL_KWARGS, seed=args.seed)
+        naive.fit(data)
+        world_models[NAIVE] = naive
+    results = {"oracle": problem.oracle}
+    results.update({name: score_model(world_model, problem) for name, world_model in world_models.items()})
+    report(results, args)
 
 
 if __name__ == "__main__":

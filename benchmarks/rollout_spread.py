@@ -131,12 +131,16 @@ def load_states(buffer_path: str, recent: int, n_states: int, rng: np.random.Gen
     return buffer.next_observations[rows, 0], buffer.extras["sim_state"][rows, 0], scale
 
 
-def add_state_arguments(parser: argparse.ArgumentParser, n_states: int) -> None:
-    """The arguments every checkpoint-states benchmark takes: the env, the states' run, the models, the states."""
+def add_state_arguments(parser: argparse.ArgumentParser, n_states: int, models: bool = True) -> None:
+    """
+    The arguments every checkpoint-states benchmark takes: the env, the states' run, the states and (``models``) the
+    checkpoints whose world models are scored.
+    """
     parser.add_argument("--env", required=True, help="the training env id, e.g. ConfoundedHopper-v0")
     parser.add_argument("--env-kwargs", nargs="*", default=[], help="key:value pairs, as the training run's")
     parser.add_argument("--states", nargs=2, required=True, metavar=("AGENT_ZIP", "BUFFER_PKL"))
-    parser.add_argument("--model", action="append", required=True, metavar="NAME=AGENT_ZIP")
+    if models:
+        parser.add_argument("--model", action="append", required=True, metavar="NAME=AGENT_ZIP")
     parser.add_argument("--n-states", type=int, default=n_states)
     parser.add_argument("--recent", type=int, default=5000)
 

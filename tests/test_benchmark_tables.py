@@ -161,6 +161,48 @@ def test_action_response_separates_a_damped_a_spurious_and_a_level_error(monkeyp
     assert np.abs(actions).max() <= 1.0 and (actions[:, 1:] != mean_action[:, None]).all()
 
 
+def test_overlap_control_replays_recorded_rows_and_its_control_breaks_the_confounding(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import gymnasium as gym
+
+    from sb3_dpc.buffers import ProxyReplayBuffer
+
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))  # it imports its siblings
+    script = _load_script("overlap_control")
+    kwargs = {"reward_confounding": 0.3}
+    env = gym.make("ConfoundedHopper-v0", **kwargs).unwrapped
+    buffer = ProxyReplayBuffer(100, env.observation_space, env.action_space, device="cpu")
+    obs, info = env.reset(seed=3)
+    starts, agent_actions, outcomes = [info["sim_state"]], [], []
+    rng = np.random.default_rng(0)
+    for t in range(30):
+        action = rng.uniform(-1.0, 1.0, size=3).astype(np.float32)
+        next_obs, reward, _, _, info = env.step(action)
+        done = t == 9  # an episode boundary after row 9: row 10's start counts as unrecorded
+        buffer.add(obs[None], next_obs[None], buffer.scale_action(action[None]), np.array([reward]), np.array([done]), [info])
+        starts.append(info["sim_state"])
+        agent_actions.append(action)
+        outcomes.append((next_obs, reward))
+        obs = next_obs
+    sim_states, start_obs, actions = script.recorded_starts(buffer)
+    kept = [t for t in range(1, 30) if t != 10]
+    np.testing.assert_array_equal(sim_states, np.stack(starts)[kept])
+    np.testing.assert_allclose(start_obs, buffer.observations[kept, 0])
+    np.testing.assert_allclose(actions, np.stack(agent_actions)[kept], atol=1e-6)
+
+    # replayed in order from the env's own seed, the steps are the original ones
+    replayed = script.replay(gym.make("ConfoundedHopper-v0", **kwargs).unwrapped, np.stack(starts[:-1]),
+                             np.stack(agent_actions), seed=3)  # fmt: skip
+    np.testing.assert_allclose(replayed.next_obs, np.stack([o for o, _ in outcomes]), atol=1e-5)
+    np.testing.assert_allclose(replayed.reward, [r for _, r in outcomes], atol=1e-5)
+    control_env = gym.make("ConfoundedHopper-v0", **kwargs, independent_reflex=True).unwrapped
+    control = script.replay(control_env, np.stack(starts[:-1]), np.stack(agent_actions), seed=3)
+    np.testing.assert_array_equal(control.obs, replayed.obs)  # the same start states
+    assert not np.allclose(control.action, replayed.action)  # a reflex of another U
+    assert not np.allclose(control.reward, replayed.reward)
+
+
 def test_fit_cost_alternates_the_first_model_and_pairs_each_repeats_fits() -> None:
     fit_cost = _load_script("fit_cost")
     calls = []
