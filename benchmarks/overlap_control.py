@@ -57,6 +57,7 @@ BRIDGE_KWARGS: dict[str, Any] = {
     "batch_size": 256,
 }
 CONTROL = "naive (independent reflex)"
+MODELS = ("naive", "adjusted", "bridge", CONTROL)
 
 
 def recorded_starts(buffer: ProxyReplayBuffer) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -128,10 +129,13 @@ def main() -> None:
     parser.add_argument("--bridge-kwargs", nargs="*", default=None, help=f"key:value (default {BRIDGE_KWARGS})")
     parser.add_argument("--max-gradient-steps", type=int, default=CPU_MODEL_KWARGS["max_gradient_steps"])
     parser.add_argument("--patience", type=int, default=CPU_MODEL_KWARGS["patience"])
+    parser.add_argument("--models", nargs="+", choices=MODELS, default=list(MODELS), help="the models to fit")
     args = parser.parse_args()
     check_response_arguments(parser, args)
     if args.max_gradient_steps < 1 or args.patience < 1:
         parser.error("--max-gradient-steps and --patience must be >= 1")
+    if len(set(args.models)) != len(args.models):
+        parser.error(f"--models names a model twice: {args.models}")
     th.set_num_threads(1)
     rng = np.random.default_rng(args.seed)
     env_kwargs = parse_key_values(args.env_kwargs, "--env-kwargs")
@@ -153,7 +157,9 @@ def main() -> None:
     control = replay(control_env, sim_states, actions, args.seed)
     model_kwargs = {**CPU_MODEL_KWARGS, "max_gradient_steps": args.max_gradient_steps, "patience": args.patience}
     results: dict[str, dict[str, float]] = {"oracle": problem.oracle}
-    for name, (model, data) in fitted_models(confounded, control, model_kwargs, bridge_kwargs, args.seed).items():
+    models = fitted_models(confounded, control, model_kwargs, bridge_kwargs, args.seed)
+    for name in args.models:
+        model, data = models[name]
         start = time.perf_counter()
         fit = model.fit(data)
         results[name] = {
