@@ -19,7 +19,7 @@ The models of Table 1's protocol (``sb3_dpc.model_error.CPU_MODEL_KWARGS``, ``--
 - ``adjusted``: the (s, a, w) regression of the confounded rows integrated over w ~ p(w | s), the backdoor adjustment
   that W allows where it pins down U;
 - ``bridge``: :class:`~sb3_dpc.world_models.BridgeWorldModel` on the confounded rows with ``--bridge-kwargs``;
-- ``naive (independent reflex)``: MBPO's ensemble on the control's rows.
+- ``control`` (its row: ``naive (independent reflex)``): MBPO's ensemble on the control's rows.
 
 Each is scored at the states, actions and do() truth of ``benchmarks/action_response.py`` (the same arguments give the
 same states, actions and truth). The control bounds what the coverage allows; the distance from it to the adjusted
@@ -42,6 +42,7 @@ import torch as th
 
 # the sibling scripts' states, truth and scores (run from the repository root)
 from action_response import add_response_arguments, check_response_arguments, report, response_problem, score_model
+from rollout_spread import parse_models
 
 import sb3_dpc  # noqa: F401 (registers the envs)
 from sb3_dpc.buffers import ProxyReplayBuffer
@@ -56,8 +57,8 @@ BRIDGE_KWARGS: dict[str, Any] = {
     "correction_solver": "closed_form",
     "batch_size": 256,
 }
-CONTROL = "naive (independent reflex)"
-MODELS = ("naive", "adjusted", "bridge", CONTROL)
+CONTROL = "naive (independent reflex)"  # the control's row in the output
+MODELS = ("naive", "adjusted", "bridge", "control")  # --models' names
 
 
 def recorded_starts(buffer: ProxyReplayBuffer) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -109,7 +110,7 @@ def replay(env: Any, sim_states: np.ndarray, actions: np.ndarray, seed: int) -> 
 def fitted_models(
     confounded: Transitions, control: Transitions, model_kwargs: dict[str, Any], bridge_kwargs: dict[str, Any], seed: int
 ) -> dict[str, tuple[WorldModel, Transitions]]:
-    """The four models of the module docstring, unfitted, each with the rows it is fitted on."""
+    """The four models of the module docstring by their ``--models`` names, unfitted, each with the rows it is fitted on."""
     obs_dim, action_dim = confounded.obs.shape[1], confounded.action.shape[1]
     proxy_w_dim, proxy_z_dim = confounded.proxy_w.shape[1], confounded.proxy_z.shape[1]
     return {
@@ -119,7 +120,7 @@ def fitted_models(
             BridgeWorldModel(obs_dim, action_dim, proxy_w_dim, proxy_z_dim, **{**model_kwargs, **bridge_kwargs}, seed=seed),
             confounded,
         ),
-        CONTROL: (NaiveWorldModel(obs_dim, action_dim, **model_kwargs, seed=seed), control),
+        "control": (NaiveWorldModel(obs_dim, action_dim, **model_kwargs, seed=seed), control),
     }
 
 
@@ -137,32 +138,38 @@ def main() -> None:
     if len(set(args.models)) != len(args.models):
         parser.error(f"--models names a model twice: {args.models}")
     th.set_num_threads(1)
-    rng = np.random.default_rng(args.seed)
-    env_kwargs = parse_key_values(args.env_kwargs, "--env-kwargs")
-    bridge_kwargs = BRIDGE_KWARGS if args.bridge_kwargs is None else parse_key_values(args.bridge_kwargs, "--bridge-kwargs")
-    if "independent_reflex" in env_kwargs:
-        parser.error("--env-kwargs must be the run's confounded env's: the control sets independent_reflex itself")
     try:
+        env_kwargs = parse_key_values(args.env_kwargs, "--env-kwargs")
+        if "independent_reflex" in env_kwargs:
+            raise ValueError("--env-kwargs must be the run's confounded env's: the control sets independent_reflex itself")
+        bridge_kwargs = (
+            BRIDGE_KWARGS if args.bridge_kwargs is None else parse_key_values(args.bridge_kwargs, "--bridge-kwargs")
+        )
+        parse_models([f"states={args.states[0]}"])  # the states' run must not be normalized
         env: Any = gym.make(args.env, **env_kwargs).unwrapped
+        control_env: Any = gym.make(args.env, **env_kwargs, independent_reflex=True).unwrapped
         with open(args.states[1], "rb") as file:
             buffer = pickle.load(file)
         if not isinstance(buffer, ProxyReplayBuffer):
             raise ValueError(f"{args.states[1]} must hold a ProxyReplayBuffer (a model-based run's)")
         sim_states, _, actions = recorded_starts(buffer)
-        problem = response_problem(env, args, rng)
+        confounded = replay(env, sim_states, actions, args.seed)
+        control = replay(control_env, sim_states, actions, args.seed)
+        model_kwargs = {**CPU_MODEL_KWARGS, "max_gradient_steps": args.max_gradient_steps, "patience": args.patience}
+        try:
+            models = fitted_models(confounded, control, model_kwargs, bridge_kwargs, args.seed)
+        except TypeError as error:  # a --bridge-kwargs key the bridge does not take
+            raise ValueError(f"--bridge-kwargs: {error}") from error
+        # the states, actions and truth of action_response.py (the replays use the envs' own seeded streams)
+        problem = response_problem(env, args, np.random.default_rng(args.seed))
     except ValueError as error:
         parser.error(str(error))
-    control_env: Any = gym.make(args.env, **env_kwargs, independent_reflex=True).unwrapped
-    confounded = replay(env, sim_states, actions, args.seed)
-    control = replay(control_env, sim_states, actions, args.seed)
-    model_kwargs = {**CPU_MODEL_KWARGS, "max_gradient_steps": args.max_gradient_steps, "patience": args.patience}
     results: dict[str, dict[str, float]] = {"oracle": problem.oracle}
-    models = fitted_models(confounded, control, model_kwargs, bridge_kwargs, args.seed)
     for name in args.models:
         model, data = models[name]
         start = time.perf_counter()
         fit = model.fit(data)
-        results[name] = {
+        results[CONTROL if name == "control" else name] = {
             **score_model(model, problem),
             "fit_gradient_steps": float(fit["gradient_steps"]),
             "fit_seconds": time.perf_counter() - start,
