@@ -107,7 +107,7 @@ def replay(env: Any, sim_states: np.ndarray, actions: np.ndarray, seed: int) -> 
     )
 
 
-def fitted_models(
+def models_to_fit(
     confounded: Transitions, control: Transitions, model_kwargs: dict[str, Any], bridge_kwargs: dict[str, Any], seed: int
 ) -> dict[str, tuple[WorldModel, Transitions]]:
     """The four models of the module docstring by their ``--models`` names, unfitted, each with the rows it is fitted on."""
@@ -127,7 +127,9 @@ def fitted_models(
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_response_arguments(parser, models=False)
-    parser.add_argument("--bridge-kwargs", nargs="*", default=None, help=f"key:value (default {BRIDGE_KWARGS})")
+    parser.add_argument(
+        "--bridge-kwargs", nargs="*", default=None, help=f"key:value on top of the Table-1 kwargs (default {BRIDGE_KWARGS})"
+    )
     parser.add_argument("--max-gradient-steps", type=int, default=CPU_MODEL_KWARGS["max_gradient_steps"])
     parser.add_argument("--patience", type=int, default=CPU_MODEL_KWARGS["patience"])
     parser.add_argument("--models", nargs="+", choices=MODELS, default=list(MODELS), help="the models to fit")
@@ -157,7 +159,7 @@ def main() -> None:
         control = replay(control_env, sim_states, actions, args.seed)
         model_kwargs = {**CPU_MODEL_KWARGS, "max_gradient_steps": args.max_gradient_steps, "patience": args.patience}
         try:
-            models = fitted_models(confounded, control, model_kwargs, bridge_kwargs, args.seed)
+            models = models_to_fit(confounded, control, model_kwargs, bridge_kwargs, args.seed)
         except TypeError as error:  # a --bridge-kwargs key the bridge does not take
             raise ValueError(f"--bridge-kwargs: {error}") from error
         # the states, actions and truth of action_response.py (the replays use the envs' own seeded streams)
