@@ -201,7 +201,8 @@ class BridgeWorldModel(WorldModel):
         are narrower than the env's do() draws where W does not carry all of the next state's noise, while the naive
         model's Gaussian draws are wider (the state's variance against the truth's: HalfCheetah 0.76-0.87x, with the
         noise 2.1-2.4x, the do() model 2.5-2.9x, ``results/policy/halfcheetah_60k_do/README.md``; Hopper 0.48x, with
-        the noise 0.80x, the do() model 1.26x, ``results/policy/hopper_60k_residual_noise/README.md``)
+        the noise 0.80x, the do() model 1.26x, ``results/policy/hopper_60k_residual_noise/README.md``). With the noise a
+        Hopper sac-dpc run (seed 1, 60k) averaged 275 over 30k-60k against 260 without it (the do() model's 509)
     :param holdout_ratio: held-out fraction
     :param max_holdout: cap on held-out rows
     :param patience: epochs without improvement before stopping
