@@ -100,7 +100,12 @@ class ResponseProblem(NamedTuple):
 
 
 def response_problem(env: Any, args: argparse.Namespace, rng: np.random.Generator) -> ResponseProblem:
-    """The states of ``--states``, its policy's mean action and perturbations there, and the do() truth of each pair."""
+    """
+    The states of ``--states``, its policy's mean action and perturbations there, and the do() truth of each pair.
+
+    :raises ValueError: if the states' run normalized its observations, or its buffer cannot give the states
+    """
+    parse_models([f"states={args.states[0]}"])  # the states' run must not be normalized
     obs, sim_states, scale = load_states(args.states[1], args.recent, args.n_states, rng)
     mean_action, _ = SACDPC.load(args.states[0], device="cpu").predict(obs, deterministic=True)
     actions = perturbed_actions(mean_action, args.actions, args.action_noise, env.action_space.low, env.action_space.high, rng)
@@ -159,7 +164,6 @@ def main() -> None:
         models = parse_models(args.model)
         if args.fit_naive and NAIVE in models:
             raise ValueError(f"--fit-naive scores its model as {NAIVE!r}: give the --model of that name another name")
-        parse_models([f"states={args.states[0]}"])  # the states' run must not be normalized either
         env: Any = gym.make(args.env, **parse_key_values(args.env_kwargs, "--env-kwargs")).unwrapped
         problem = response_problem(env, args, rng)
     except ValueError as error:

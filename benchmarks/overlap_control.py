@@ -42,7 +42,6 @@ import torch as th
 
 # the sibling scripts' states, truth and scores (run from the repository root)
 from action_response import add_response_arguments, check_response_arguments, report, response_problem, score_model
-from rollout_spread import parse_models
 
 import sb3_dpc  # noqa: F401 (registers the envs)
 from sb3_dpc.buffers import ProxyReplayBuffer
@@ -147,7 +146,6 @@ def main() -> None:
         bridge_kwargs = (
             BRIDGE_KWARGS if args.bridge_kwargs is None else parse_key_values(args.bridge_kwargs, "--bridge-kwargs")
         )
-        parse_models([f"states={args.states[0]}"])  # the states' run must not be normalized
         env: Any = gym.make(args.env, **env_kwargs).unwrapped
         control_env: Any = gym.make(args.env, **env_kwargs, independent_reflex=True).unwrapped
         with open(args.states[1], "rb") as file:
