@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch as th
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -201,6 +202,81 @@ def test_overlap_control_replays_recorded_rows_and_its_control_breaks_the_confou
     np.testing.assert_array_equal(control.obs, replayed.obs)  # the same start states
     assert not np.allclose(control.action, replayed.action)  # a reflex of another U
     assert not np.allclose(control.reward, replayed.reward)
+
+
+def test_action_overlap_measures_how_much_of_the_executed_action_the_proxy_predicts() -> None:
+    import gymnasium as gym
+
+    from sb3_dpc.buffers import ProxyReplayBuffer
+
+    script = _load_script("action_overlap")
+
+    class ConstantPolicy:  # the policy's mean action everywhere
+        def predict(self, obs: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, None]:
+            return np.full((len(obs), 3), 0.1, dtype=np.float32), None
+
+    def filled(independent_reflex: bool, noise: float) -> ProxyReplayBuffer:
+        env = gym.make("ConfoundedHopper-v0", independent_reflex=independent_reflex).unwrapped
+        buffer = ProxyReplayBuffer(400, env.observation_space, env.action_space, device="cpu")
+        obs, _ = env.reset(seed=0)
+        rng = np.random.default_rng(1)
+        for _ in range(300):
+            action = (0.1 + noise * rng.standard_normal(3)).astype(np.float32)
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            done = terminated or truncated
+            scaled = buffer.scale_action(action[None])
+            buffer.add(obs[None], next_obs[None], scaled, np.array([reward]), np.array([done]), [info])
+            obs = env.reset()[0] if done else next_obs
+        return buffer
+
+    confounded = script.action_overlap(ConstantPolicy(), filled(False, 0.0), recent=250)
+    noisy = script.action_overlap(ConstantPolicy(), filled(False, 0.3), recent=250)
+    control = script.action_overlap(ConstantPolicy(), filled(True, 0.0), recent=250)
+    assert confounded["noise_std"] == pytest.approx(0.0, abs=1e-6) and noisy["noise_std"] == pytest.approx(0.3, rel=0.15)
+    assert 0.4 < confounded["reflex_std"] < 0.9 and 0.0 < confounded["clipped"] < 1.0
+    # without agent noise Z predicts most of the executed deviation; the agent's noise dilutes it; with the reflex
+    # driven by another draw of U it predicts nothing
+    assert confounded["z_r2"] > 0.8 and noisy["z_r2"] < confounded["z_r2"] - 0.05
+    assert control["z_r2"] < 0.1
+    with pytest.raises(ValueError, match="more than the buffer's 300 rows"):
+        script.action_overlap(ConstantPolicy(), filled(False, 0.0), recent=301)
+
+
+def test_response_trace_statistics_are_the_held_out_residuals_of_h_and_of_its_regression(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from sb3_dpc.world_models import BridgeWorldModel, Transitions
+
+    monkeypatch.syspath_prepend(str(ROOT / "benchmarks"))  # it imports its siblings
+    script = _load_script("response_trace")
+    rng = np.random.default_rng(0)
+    obs, action, proxy_w, proxy_z = (rng.standard_normal((600, 2)) for _ in range(4))
+    next_obs = obs + 0.5 * action + 0.3 * proxy_w + 0.1 * rng.standard_normal((600, 2))
+    reward = action.sum(1) + proxy_w[:, 0] + 0.1 * rng.standard_normal(600)
+    data = Transitions.from_arrays(obs, action, next_obs, reward, proxy_w, proxy_z)
+    model = BridgeWorldModel(
+        2, 2, 2, 2, ensemble_size=1, n_elites=1, hidden_sizes=(16, 16), weight_decays=(1e-5,) * 3, batch_size=64,
+        max_gradient_steps=30, warm_start_steps=10, warm_start_loss="nll", moment_correction="linear",
+        correction_solver="closed_form", seed=0,
+    )  # fmt: skip
+    model.fit(data.index(np.arange(400)))
+    held_out = data.index(np.arange(400, 600))
+    stats = script.held_out_statistics(model, held_out, chunk_rows=100)
+    # h's squared errors from the public prediction at the held-out proxies, in the targets' standardised units
+    predicted_obs, predicted_reward = model.bridge_prediction(held_out.obs, held_out.action, held_out.proxy_w)
+    std = model.normalizers["targets"].std.numpy()
+    state_residual = (held_out.next_obs - predicted_obs) / std[:2]
+    reward_residual = (held_out.reward - predicted_reward) / std[2]
+    assert stats["h_reward_mse"] == pytest.approx((reward_residual**2).mean(), rel=1e-4)
+    assert stats["h_mse"] == pytest.approx((state_residual**2).sum(1).mean() + (reward_residual**2).mean(), rel=1e-4)
+    assert stats["h_mse"] != pytest.approx(stats["g_mse"], rel=1e-3)  # the correction changes h
+    with th.no_grad():
+        for param in model.network.correction.parameters():
+            param.zero_()
+    regression_only = script.held_out_statistics(model, held_out, chunk_rows=100)
+    for name in ("mse", "reward_mse", "U", "reward_U", "reward_U_az", "reward_U_z"):
+        assert regression_only[f"h_{name}"] == pytest.approx(regression_only[f"g_{name}"])
+        assert regression_only[f"g_{name}"] == pytest.approx(stats[f"g_{name}"])  # g does not depend on δ
 
 
 def test_fit_cost_alternates_the_first_model_and_pairs_each_repeats_fits() -> None:
