@@ -766,6 +766,30 @@ def test_bad_shapes_raise(name: str, tiny_data: Transitions) -> None:
         model.fit(tiny_data.index(slice(0, 3)))
 
 
+@pytest.mark.parametrize("kwargs", [{}, {"warm_start_loss": "nll", "moment_correction": "linear"}])
+def test_additive_bridge_separates_the_action_from_the_proxy(kwargs: dict[str, object], tiny_data: Transitions) -> None:
+    model = tiny_model("dpc", bridge_form="additive", **kwargs)
+    model.fit(tiny_data)
+    assert model.gradient_steps_done > 0
+    obs, action = query_points(20)
+    other_action = np.clip(action[::-1] + 0.3, -1.0, 1.0)
+    proxy_w = tiny_data.proxy_w[:20]
+    other_w = tiny_data.proxy_w[20:40]
+
+    def action_effect(model: WorldModel, w: np.ndarray) -> np.ndarray:
+        next_obs, reward = model.bridge_prediction(obs, action, w)
+        other_next_obs, other_reward = model.bridge_prediction(obs, other_action, w)
+        return np.c_[next_obs - other_next_obs, reward - other_reward]
+
+    # h = f(s, a) + k(s, w): how h changes with the action does not depend on w
+    np.testing.assert_allclose(action_effect(model, proxy_w), action_effect(model, other_w), atol=1e-5)
+    joint = tiny_model("dpc", **kwargs)
+    joint.fit(tiny_data)
+    assert np.abs(action_effect(joint, proxy_w) - action_effect(joint, other_w)).max() > 1e-3
+    with pytest.raises(ValueError, match=r"bridge_form must be one of \('joint', 'additive'\)"):
+        tiny_model("dpc", bridge_form="sum")
+
+
 def test_bridge_rejects_data_without_its_proxies(tiny_data: Transitions) -> None:
     with pytest.raises(ValueError, match=r"proxy_w \(n, 2\) and proxy_z \(n, 2\)"):
         tiny_model("bridge").fit(tiny_data._replace(proxy_z=tiny_data.proxy_z[:, :1]))
@@ -778,6 +802,7 @@ def test_bridge_rejects_data_without_its_proxies(tiny_data: Transitions) -> None
         ("dpc", {}),
         ("dpc", {"proxy_sampler": "knn", "statistic": "V"}),
         ("dpc", {"warm_start_loss": "nll", "warm_start_steps": 2}),
+        ("dpc", {"bridge_form": "additive", "warm_start_loss": "nll", "moment_correction": "linear"}),
         ("adjusted", {"proxy_sampler": "knn"}),
     ],
 )

@@ -27,6 +27,8 @@ MOMENT_CORRECTIONS = (None, "linear")
 
 #: how a linear correction is fitted: minibatch gradient steps on the moment loss, or the loss's exact minimiser
 CORRECTION_SOLVERS = ("gradient", "closed_form")
+#: the form of h: one network of (s, a, w), or f(s, a) + k(s, w)
+BRIDGE_FORMS = ("joint", "additive")
 
 #: ridge coefficients the closed-form correction chooses from by the held-out V-statistic, relative to the mean diagonal
 #: of the correction's weight block of the moment matrix (scale-free; besides them δ = 0 is a candidate)
@@ -36,6 +38,68 @@ CORRECTION_RIDGES = (0.0, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0)
 def _with_bias(x: th.Tensor) -> th.Tensor:
     """[x, 1]: the features of a linear map with a bias, (n, d + 1)."""
     return th.cat([x, x.new_ones(x.shape[0], 1)], dim=1)
+
+
+class AdditiveBridge(nn.Module):
+    """
+    h(s, a, w) = f(s, a) + k(s, w): two networks of one class (ensemble MLPs, or Gaussian ensembles whose means add and
+    whose variances add), each with the bridge's hidden sizes, on the standardised inputs x = (s, a, w) split. The
+    interventional mean E[h | s, do(a)] = f(s, a) + E[k(s, W) | s] then never evaluates h at an (a, w) pair: how the
+    prediction changes with the action is f's alone.
+
+    :param network_class: :class:`~sb3_dpc.world_models.layers.EnsembleMLP` or
+        :class:`~sb3_dpc.world_models.naive.GaussianEnsemble`
+    :param ensemble_size: members E
+    :param split: the sizes (ds, da, dw) of the input blocks
+    :param out_features: output size
+    :param hidden_sizes: hidden widths of each network
+    :param weight_decays: per-layer l2 coefficients of each network
+    :param generator: torch generator for the initialisation
+    """
+
+    def __init__(
+        self,
+        network_class: type[EnsembleMLP] | type[GaussianEnsemble],
+        ensemble_size: int,
+        split: tuple[int, int, int],
+        out_features: int,
+        hidden_sizes: Sequence[int],
+        weight_decays: Sequence[float],
+        generator: th.Generator,
+    ) -> None:
+        super().__init__()
+        self.split = split
+        obs_dim, action_dim, proxy_w_dim = split
+        self.action_part = network_class(
+            ensemble_size, obs_dim + action_dim, out_features, hidden_sizes, weight_decays, generator
+        )
+        self.proxy_part = network_class(
+            ensemble_size, obs_dim + proxy_w_dim, out_features, hidden_sizes, weight_decays, generator
+        )
+
+    def forward(self, x: th.Tensor, members: th.Tensor | None = None) -> th.Tensor | tuple[th.Tensor, th.Tensor]:
+        """f(s, a) + k(s, w), (M, n, out); with Gaussian parts the mean and the log of the summed variances."""
+        obs, action, proxy_w = x.split(self.split, dim=-1)
+        action_out = self.action_part(th.cat([obs, action], dim=-1), members)
+        proxy_out = self.proxy_part(th.cat([obs, proxy_w], dim=-1), members)
+        if isinstance(action_out, tuple):
+            return action_out[0] + proxy_out[0], th.logaddexp(action_out[1], proxy_out[1])
+        return action_out + proxy_out
+
+    def _mlps(self) -> list[EnsembleMLP]:
+        return [part.mlp if isinstance(part, GaussianEnsemble) else part for part in (self.action_part, self.proxy_part)]
+
+    def weight_decay_loss(self) -> th.Tensor:
+        """Both networks' l2 terms."""
+        first, second = self._mlps()
+        return first.weight_decay_loss() + second.weight_decay_loss()
+
+    def logvar_bound_penalty(self) -> th.Tensor:
+        """Both Gaussian parts' bound penalties (MBPO's)."""
+        return self.action_part.logvar_bound_penalty() + self.proxy_part.logvar_bound_penalty()
+
+
+RegressionNetwork = EnsembleMLP | GaussianEnsemble | AdditiveBridge
 
 
 class CorrectedBridge(nn.Module):
@@ -52,7 +116,7 @@ class CorrectedBridge(nn.Module):
 
     def __init__(
         self,
-        base: EnsembleMLP | GaussianEnsemble,
+        base: RegressionNetwork,
         ensemble_size: int,
         in_features: int,
         out_features: int,
@@ -67,7 +131,7 @@ class CorrectedBridge(nn.Module):
     def base_mean(self, x: th.Tensor, members: th.Tensor | None = None) -> th.Tensor:
         """g(x), (M, n, out)."""
         out = self.base(x, members)
-        return out[0] if isinstance(self.base, GaussianEnsemble) else out
+        return out[0] if isinstance(out, tuple) else out
 
     def forward(self, x: th.Tensor, members: th.Tensor | None = None) -> th.Tensor:
         """h(x) = g(x) + δ(x), (M, n, out)."""
@@ -195,6 +259,11 @@ class BridgeWorldModel(WorldModel):
         ``results/model_error/bridge_variants/README.md`` (v11)
     :param correction_kernel_rows: rows per kernel block of the closed-form correction (its cost is linear in the
         training rows and in this)
+    :param bridge_form: "joint": h is one network of (s, a, w). "additive": h = f(s, a) + k(s, w)
+        (:class:`AdditiveBridge`, twice the network's cost), the form of a confounder that acts additively (as in every
+        env here). The do() integral of a joint h evaluates it at (a, w) pairs the confounded data make rare (w from
+        p(w | s), not p(w | s, a)), where nothing constrains it; the additive form never does, and its action response
+        is f's. Measured: ``results/policy/hopper_60k_residual_noise/README.md``
     :param sample_residual_noise: :meth:`sample` (MBPO's rollout step) adds to the random elite's bridge at one draw of
         w its held-out residual noise, N(0, diag σ²_k), as the uncertainty-aware hosts' step does
         (:func:`~sb3_dpc.rollouts.base.model_step`). False (default): the w draw is the step's only noise, so the draws
@@ -214,7 +283,7 @@ class BridgeWorldModel(WorldModel):
     :param seed: seed of the model's torch generator
     """
 
-    network: EnsembleMLP | GaussianEnsemble | CorrectedBridge
+    network: RegressionNetwork | CorrectedBridge
 
     def __init__(
         self,
@@ -245,6 +314,7 @@ class BridgeWorldModel(WorldModel):
         moment_correction: str | None = None,
         correction_solver: str = "gradient",
         correction_kernel_rows: int = 2048,
+        bridge_form: str = "joint",
         sample_residual_noise: bool = False,
         holdout_ratio: float = 0.2,
         max_holdout: int = 5000,
@@ -337,6 +407,9 @@ class BridgeWorldModel(WorldModel):
         check_number("correction_kernel_rows", correction_kernel_rows, 2, integer=True)
         self.correction_solver = correction_solver
         self.correction_kernel_rows = correction_kernel_rows
+        if bridge_form not in BRIDGE_FORMS:
+            raise ValueError(f"bridge_form must be one of {BRIDGE_FORMS}, got {bridge_form!r}")
+        self.bridge_form = bridge_form
         check_flag("sample_residual_noise", sample_residual_noise)
         self.sample_residual_noise = bool(sample_residual_noise)
         self._stage: str | None = None  # "regression" / "correction" while a corrected bridge fits
@@ -346,18 +419,26 @@ class BridgeWorldModel(WorldModel):
         self._setup_model()
         self.residual_var = th.ones(ensemble_size, self.output_dim, device=self.device)
 
-    def _build_network(self) -> EnsembleMLP | GaussianEnsemble | CorrectedBridge:
+    def _build_network(self) -> RegressionNetwork | CorrectedBridge:
         n_inputs = self.obs_dim + self.action_dim + self.proxy_w_dim
         network_class = GaussianEnsemble if self.warm_start_loss == "nll" else EnsembleMLP
-        base = network_class(
-            self.ensemble_size, n_inputs, self.output_dim, self.hidden_sizes, self.weight_decays, self._generator
-        )
+        base: RegressionNetwork
+        if self.bridge_form == "additive":
+            split = (self.obs_dim, self.action_dim, self.proxy_w_dim)
+            base = AdditiveBridge(
+                network_class, self.ensemble_size, split, self.output_dim, self.hidden_sizes, self.weight_decays,
+                self._generator,
+            )  # fmt: skip
+        else:
+            base = network_class(
+                self.ensemble_size, n_inputs, self.output_dim, self.hidden_sizes, self.weight_decays, self._generator
+            )
         if self.moment_correction is None:
             return base
         return CorrectedBridge(base, self.ensemble_size, n_inputs, self.output_dim, self._generator)
 
     @property
-    def _regression_network(self) -> EnsembleMLP | GaussianEnsemble:
+    def _regression_network(self) -> RegressionNetwork:
         """The network the warm start trains (g of a :class:`CorrectedBridge`, else the whole network)."""
         return self.network.base if isinstance(self.network, CorrectedBridge) else self.network
 
