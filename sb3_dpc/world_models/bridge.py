@@ -104,8 +104,9 @@ RegressionNetwork = EnsembleMLP | GaussianEnsemble | AdditiveBridge
 
 class CorrectedBridge(nn.Module):
     """
-    h(x) = g(x) + δ(x): a regression network g (an ensemble MLP, or a Gaussian ensemble whose mean is used) and, per
-    member, a linear correction δ(x) = x W + b of the same standardised inputs x = (s, a, w), initialised to zero.
+    h(x) = g(x) + δ(x): a regression network g (an ensemble MLP, a Gaussian ensemble whose mean is used, or an
+    :class:`AdditiveBridge` of either) and, per member, a linear correction δ(x) = x W + b of the same standardised
+    inputs x = (s, a, w), initialised to zero.
 
     :param base: the network g
     :param ensemble_size: members E
@@ -144,15 +145,15 @@ class BridgeWorldModel(WorldModel):
     restrictions E[Y - h(S, A, W) | S, A, Z] = 0 (DESIGN.md §3), and the interventional prediction
     E[s', r | s, do(a)] = ∫ h(s, a, w) p(w | s) dw.
 
-    h_D and h_R are the ds + 1 outputs of one ensemble MLP (the naive model's cost). The MMR loss of the
-    concatenated standardised residual, tr(Ξᵀ K Ξ) over its columns, is the sum of the h_D loss (seed
-    eq. 9) and the h_R loss (seed eq. 24), so both bridges are fitted exactly as the seed fits them, with a
-    shared kernel. The kernel is the product RBF on the standardised blocks (s, a, z), bandwidth per block
-    = ``bandwidth_multiplier`` x the median heuristic of the minibatch. Every member draws its own
-    minibatches (own order; optionally bootstrapped), and their E kernels are computed in one batched call;
-    the median heuristic of a step is taken on ``MEDIAN_HEURISTIC_ROWS`` random rows (of the first member's
-    minibatch) and shared by the E kernels, which keeps a fit within ~10 % of the naive model's time. The
-    l2 term λ||θ||² of eq. 9 is the per-layer ``weight_decays``.
+    h_D and h_R are the ds + 1 outputs of one ensemble MLP (the naive model's cost; two with
+    ``bridge_form="additive"``). The MMR loss of the concatenated standardised residual, tr(Ξᵀ K Ξ) over its columns,
+    is the sum of the h_D loss (seed eq. 9) and the h_R loss (seed eq. 24), so both bridges are fitted exactly as the
+    seed fits them, with a shared kernel. The kernel is the product RBF on the standardised blocks (s, a, z), bandwidth
+    per block = ``bandwidth_multiplier`` x the median heuristic of the minibatch. Every member draws its own
+    minibatches (own order; optionally bootstrapped), and their E kernels are computed in one batched call; the median
+    heuristic of a step is taken on ``MEDIAN_HEURISTIC_ROWS`` random rows (of the first member's minibatch) and shared
+    by the E kernels, which keeps a fit within ~10 % of the naive model's time. The l2 term λ||θ||² of eq. 9 is the
+    per-layer ``weight_decays``.
 
     Early stopping, snapshots and elites use the held-out U-statistic (whatever ``statistic`` trains),
     averaged over held-out chunks of about ``batch_size`` rows, each with its own kernel (computed once per
