@@ -60,6 +60,15 @@ CONTROL = "naive (independent reflex)"  # the control's row in the output
 MODELS = ("naive", "adjusted", "bridge", "control")  # --models' names
 
 
+def load_proxy_buffer(path: str) -> ProxyReplayBuffer:
+    """A saved model-based run's replay buffer (shared with the sibling scripts that read one)."""
+    with open(path, "rb") as file:
+        buffer = pickle.load(file)
+    if not isinstance(buffer, ProxyReplayBuffer):
+        raise ValueError(f"{path} must hold a ProxyReplayBuffer (a model-based run's)")
+    return buffer
+
+
 def recorded_starts(buffer: ProxyReplayBuffer) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
     The rows of a one-env buffer whose start state was recorded, in the order they were added: each one's start
@@ -148,11 +157,7 @@ def main() -> None:
         )
         env: Any = gym.make(args.env, **env_kwargs).unwrapped
         control_env: Any = gym.make(args.env, **env_kwargs, independent_reflex=True).unwrapped
-        with open(args.states[1], "rb") as file:
-            buffer = pickle.load(file)
-        if not isinstance(buffer, ProxyReplayBuffer):
-            raise ValueError(f"{args.states[1]} must hold a ProxyReplayBuffer (a model-based run's)")
-        sim_states, _, actions = recorded_starts(buffer)
+        sim_states, _, actions = recorded_starts(load_proxy_buffer(args.states[1]))
         confounded = replay(env, sim_states, actions, args.seed)
         control = replay(control_env, sim_states, actions, args.seed)
         model_kwargs = {**CPU_MODEL_KWARGS, "max_gradient_steps": args.max_gradient_steps, "patience": args.patience}

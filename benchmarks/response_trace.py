@@ -22,7 +22,6 @@ A statistic that rises as the response error rises could stop or select the fit;
 """
 
 import argparse
-import pickle
 from typing import Any
 
 import gymnasium as gym
@@ -31,10 +30,9 @@ import torch as th
 
 # the sibling scripts' states, truth, scores and replay (run from the repository root)
 from action_response import add_response_arguments, check_response_arguments, report, response_problem, score_model
-from overlap_control import BRIDGE_KWARGS, recorded_starts, replay
+from overlap_control import BRIDGE_KWARGS, load_proxy_buffer, recorded_starts, replay
 
 import sb3_dpc  # noqa: F401 (registers the envs)
-from sb3_dpc.buffers import ProxyReplayBuffer
 from sb3_dpc.model_error import CPU_MODEL_KWARGS
 from sb3_dpc.utils import parse_key_values
 from sb3_dpc.world_models import BridgeWorldModel, Transitions
@@ -92,11 +90,7 @@ def main() -> None:
         bridge_kwargs = {**BRIDGE_KWARGS, **parse_key_values(args.bridge_kwargs, "--bridge-kwargs")}
         if bridge_kwargs.get("moment_correction") != "linear":
             raise ValueError("--bridge-kwargs: the trace compares h with its regression g, so it needs a corrected bridge")
-        with open(args.states[1], "rb") as file:
-            buffer = pickle.load(file)
-        if not isinstance(buffer, ProxyReplayBuffer):
-            raise ValueError(f"{args.states[1]} must hold a ProxyReplayBuffer (a model-based run's)")
-        sim_states, _, actions = recorded_starts(buffer)
+        sim_states, _, actions = recorded_starts(load_proxy_buffer(args.states[1]))
         data = replay(env, sim_states, actions, args.seed)
         if data.n_transitions < args.eval_rows + 1000:
             raise ValueError(f"--eval-rows {args.eval_rows} leaves under 1000 of the {data.n_transitions} replayed rows")
